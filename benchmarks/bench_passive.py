@@ -1,0 +1,85 @@
+"""Timing of the passive knee, printed beside an FD-Jacobian scipy baseline measured in the same run.
+
+    python benchmarks/bench_passive.py            # all figures
+    python benchmarks/bench_passive.py --quick    # fewer repetitions
+
+Figures: one warm-started passive equilibrium (Newton with the exact Jacobian, started from the
+solution at a neighbouring angle 1 deg away), the same solve with scipy.optimize.root (MINPACK
+hybr, finite-difference Jacobian, same start and same scaled residual), one residual+Jacobian
+evaluation, and a 0-90 deg passive sweep at 1 deg steps (91 angles, continuation).
+"""
+
+import argparse
+import statistics
+import time
+
+import numpy as np
+from scipy.optimize import root
+
+from knee3d import PassiveKnee, TibialLoad, load_parameters, passive_path, solve_equilibrium
+from knee3d.equilibrium import FREE
+
+PRELOAD = TibialLoad(compression_N=20.0)
+SCALE = np.array([1, 1, 1, 20, 20])
+
+
+def timeit(fn, repeat):
+    times = []
+    for _ in range(repeat):
+        t = time.perf_counter()
+        out = fn()
+        times.append(time.perf_counter() - t)
+    return statistics.median(times), out
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--quick", action="store_true")
+    args = ap.parse_args()
+    rep = 5 if args.quick else 30
+    knee = PassiveKnee(load_parameters())
+    print("knee3d passive-knee benchmarks (median of repeats)")
+    for deg in (30.0, 60.0):
+        phi = np.radians(deg)
+        start = solve_equilibrium(knee, np.radians(deg - 1.0), PRELOAD).q[FREE]
+        t_res, _ = timeit(lambda: knee.residual(start, phi, PRELOAD), rep * 10)
+        t_new, r = timeit(lambda: solve_equilibrium(knee, phi, PRELOAD, x0=start), rep)
+        nfev = {"n": 0}
+
+        def f(y):
+            nfev["n"] += 1
+            return SCALE * knee.residual(y, phi, PRELOAD, derivatives=False)[0]
+
+        def scipy_solve():
+            nfev["n"] = 0
+            return root(f, start, method="hybr", options={"xtol": 1e-12})
+
+        t_sci, s = timeit(scipy_solve, rep)
+        agree = np.abs(s.x - r.q[FREE]).max()
+        print(f"  flexion {deg:4.0f} deg  residual+Jacobian {t_res * 1e3:6.3f} ms | "
+              f"warm Newton {t_new * 1e3:6.2f} ms ({r.iterations} it, converged={r.converged}) | "
+              f"scipy hybr FD-Jacobian {t_sci * 1e3:6.2f} ms ({nfev['n']} fev, success={s.success}) | "
+              f"max |x_newton - x_scipy| {agree:.1e}")
+    angles = np.arange(0, 91, 1.0)
+    t_sweep, sw = timeit(lambda: passive_path(knee, angles), 1 if args.quick else 3)
+    ok = sum(r.converged for r in sw.results)
+    print(f"  0-90 deg passive sweep, {len(angles)} angles: {t_sweep:.3f} s ({ok}/{len(angles)} converged, "
+          f"{t_sweep / len(angles) * 1e3:.2f} ms per angle)")
+
+    def scipy_sweep():
+        x = solve_equilibrium(knee, 0.0, PRELOAD).q[FREE]
+        n_ok = 0
+        for a in angles:
+            phi = np.radians(a)
+            s = root(lambda y: SCALE * knee.residual(y, phi, PRELOAD, derivatives=False)[0], x, method="hybr",
+                     options={"xtol": 1e-12})
+            if s.success:
+                x, n_ok = s.x, n_ok + 1
+        return n_ok
+
+    t_ss, n_ok = timeit(scipy_sweep, 1)
+    print(f"  same sweep with scipy hybr FD-Jacobian: {t_ss:.3f} s ({n_ok}/{len(angles)} succeeded)")
+
+
+if __name__ == "__main__":
+    main()

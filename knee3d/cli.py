@@ -1,0 +1,211 @@
+"""Command line: ``knee3d passive | laxity | calibrate-ligaments``.
+
+Exit status: 0 success; 1 a knee3d error (bad parameter file, angle out of range, ...), with the
+message on stderr; 3 the command finished but some angle did not converge (those rows say
+``converged=false`` with their diagnostics).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from .errors import Knee3dError
+
+EXIT_ERROR = 1
+EXIT_NOT_CONVERGED = 3
+
+
+def parse_angles(text: str) -> np.ndarray:
+    """``start:stop:step`` (inclusive of stop) or a comma list, in degrees."""
+    try:
+        if ":" in text:
+            parts = [float(p) for p in text.split(":")]
+            if len(parts) == 2:
+                parts.append(5.0)
+            if len(parts) != 3:
+                raise ValueError
+            start, stop, step = parts
+            if step <= 0 or stop < start:
+                raise Knee3dError(f"angle range {text!r}: need start <= stop and a positive step")
+            n = int(np.floor((stop - start) / step + 1e-9)) + 1
+            return start + step * np.arange(n)
+        return np.array([float(p) for p in text.split(",") if p.strip()])
+    except ValueError:
+        raise Knee3dError(f"cannot read angles {text!r}: use start:stop:step (e.g. 0:90:15) or a list 0,30,60") from None
+
+
+def _progress(total, desc):
+    try:
+        from tqdm import tqdm
+    except ImportError:  # pragma: no cover
+        return None, None
+    bar = tqdm(total=total, desc=desc, unit="angle", file=sys.stderr, disable=None, leave=False)
+    return bar, bar.update
+
+
+def _conditions(args):
+    from .experiments.passive import PassiveConditions
+    if not np.isfinite(args.preload) or args.preload < 0:
+        raise Knee3dError(f"--preload must be a finite force >= 0 N, got {args.preload}")
+    return PassiveConditions(preload_N=args.preload, gravity=args.gravity)
+
+
+def _knee(args):
+    from .equilibrium import PassiveKnee
+    from .parameters import load_parameters
+    return PassiveKnee(load_parameters(args.params))
+
+
+def cmd_passive(args) -> int:
+    from .experiments.passive import check_flexion_angles, passive_path
+    from .outputs.plots import plot_passive
+    from .outputs.tables import state_columns, write_csv
+    angles = check_flexion_angles(parse_angles(args.flexion))
+    conditions = _conditions(args)
+    knee = _knee(args)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    bar, cb = _progress(len(angles), "passive path")
+    sweep = passive_path(knee, angles, conditions, progress=cb)
+    if bar is not None:
+        bar.close()
+    rows = [state_columns(knee, r) for r in sweep.results]
+    csv_path = write_csv(rows, out / "passive.csv")
+    png = plot_passive(rows, out / "passive.png")
+    return _summary([r.converged for r in sweep.results], angles, [csv_path, png])
+
+
+def cmd_laxity(args) -> int:
+    from .experiments.calibration import load_laxity_targets
+    from .experiments.passive import check_flexion_angles, laxity
+    from .outputs.plots import plot_laxity
+    from .outputs.tables import state_columns, write_csv
+    angles = check_flexion_angles(parse_angles(args.flexion))
+    conditions = _conditions(args)
+    knee = _knee(args)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    bar, cb = _progress(2 * len(angles), f"{args.test} laxity")
+    from .experiments.passive import passive_path
+    unloaded = passive_path(knee, angles, conditions, progress=cb)
+    res = laxity(knee, args.test, args.load, angles, conditions, progress=cb, unloaded=unloaded)
+    if bar is not None:
+        bar.close()
+    rows = []
+    for a, d, r, u in zip(angles, res.displacement, res.loaded, res.unloaded):
+        row = {"flexion_deg": a, "load": res.load, "displacement": d}
+        cols = state_columns(knee, r)
+        row["converged"] = bool(r.converged and u.converged)
+        for k, v in cols.items():
+            if k not in ("flexion_deg", "converged"):
+                row[k] = v
+        row["unloaded_residual_norm"] = u.residual_norm
+        rows.append(row)
+    csv_path = write_csv(rows, out / f"laxity-{args.test}.csv")
+    targets = load_laxity_targets(args.data)
+    png = plot_laxity(res, out / f"laxity-{args.test}.png", targets)
+    return _summary([r["converged"] for r in rows], angles, [csv_path, png])
+
+
+def cmd_calibrate(args) -> int:
+    from .experiments.calibration import (calibrate_ligaments, calibrated_header, calibrated_sources,
+                                          calibration_report, default_laxity_data_path, load_laxity_targets)
+    from .outputs.plots import plot_calibration
+    from .parameters import base_parameter_path, load_parameters, save_parameters
+    params = load_parameters(args.params or base_parameter_path())
+    data = args.data or default_laxity_data_path()
+    targets = load_laxity_targets(data)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    bar = None
+    try:
+        from tqdm import tqdm
+        bar = tqdm(desc="calibrating (laxity-set evaluations)", unit="eval", file=sys.stderr, disable=None)
+    except ImportError:  # pragma: no cover
+        pass
+    if not (args.prior_sigma > 0 and args.prior_weight >= 0):
+        raise Knee3dError("--prior-sigma must be > 0 and --prior-weight >= 0")
+    res = calibrate_ligaments(params, targets, _conditions(args), fit_stiffness=args.fit_stiffness,
+                              prior_sigma=args.prior_sigma, prior_weight=args.prior_weight,
+                              max_evaluations=args.max_evaluations,
+                              progress=(lambda n: bar.update(1)) if bar is not None else None)
+    if bar is not None:
+        bar.close()
+    save_parameters(res.params, out, calibrated_header(res, str(data)), calibrated_sources(res))
+    report = out.with_suffix(".report.md")
+    report.write_text(calibration_report(res, out.name, Path(data).name))
+    plot_calibration(res, out.with_suffix(".report.png"))
+    print(f"wrote {out}, {report} and {out.with_suffix('.report.png')}")
+    print(f"normalized RMS laxity error: {res.rms_normalized(res.model_before):.3f} -> "
+          f"{res.rms_normalized(res.model_after):.3f}; {res.message}")
+    return 0 if res.success else EXIT_NOT_CONVERGED
+
+
+def _summary(converged, angles, paths) -> int:
+    n_ok = int(np.sum(converged))
+    for p in paths:
+        print(f"wrote {p}")
+    print(f"{n_ok} of {len(angles)} angles converged")
+    if n_ok < len(angles):
+        bad = [f"{a:g}" for a, c in zip(angles, converged) if not c]
+        print(f"not converged at {', '.join(bad)} deg (see the converged/status columns)", file=sys.stderr)
+        return EXIT_NOT_CONVERGED
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="knee3d", description="3-D musculoskeletal knee model (after Kim 1998)")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    def common(sp):
+        sp.add_argument("--params", default=None, help="knee parameter TOML file (default: the packaged knee)")
+        sp.add_argument("--preload", type=float, default=20.0, help="compressive preload along the tibia, N (default 20)")
+        sp.add_argument("--gravity", action="store_true", help="gravity on the shank (seated posture); off by default")
+
+    sp = sub.add_parser("passive", help="passive path (unloaded knee under the preload) over flexion")
+    sp.add_argument("--flexion", default="0:120:5", help="angles in deg, start:stop:step (default 0:120:5)")
+    sp.add_argument("--out", required=True, help="output folder (passive.csv, passive.png)")
+    common(sp)
+    sp.set_defaults(func=cmd_passive)
+
+    from .experiments.passive import LAXITY_TESTS
+    sp = sub.add_parser("laxity", help="in vitro style laxity test over flexion")
+    sp.add_argument("--test", required=True, choices=list(LAXITY_TESTS))
+    sp.add_argument("--load", required=True, type=float, help="load magnitude: N for drawer tests, N m for rotations")
+    sp.add_argument("--flexion", default="0:90:15", help="angles in deg (default 0:90:15)")
+    sp.add_argument("--out", required=True, help="output folder (laxity-<test>.csv and .png)")
+    sp.add_argument("--data", default=None, help="laxity data CSV for the plot (default: the packaged copy)")
+    common(sp)
+    sp.set_defaults(func=cmd_laxity)
+
+    sp = sub.add_parser("calibrate-ligaments", help="fit ligament reference strains to laxity data")
+    sp.add_argument("--params", default=None, help="starting parameter file (default: the packaged uncalibrated base)")
+    sp.add_argument("--data", default=None, help="laxity data CSV (default: the packaged copy of the pooled cadaver data)")
+    sp.add_argument("--out", required=True, help="parameter file to write (plus .report.md and .report.png)")
+    sp.add_argument("--fit-stiffness", action="store_true", help="also fit one stiffness scale per ligament group")
+    sp.add_argument("--max-evaluations", type=int, default=400, help="limit on laxity-set evaluations")
+    sp.add_argument("--prior-sigma", type=float, default=0.03,
+                    help="strain deviation from the starting reference strain that costs as much as one target spread")
+    sp.add_argument("--prior-weight", type=float, default=1.0, help="weight of that prior (0 switches it off)")
+    sp.add_argument("--preload", type=float, default=20.0, help="compressive preload, N (default 20)")
+    sp.add_argument("--gravity", action="store_true", help="gravity on the shank during the laxity tests")
+    sp.set_defaults(func=cmd_calibrate)
+    return p
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except Knee3dError as exc:
+        print(f"knee3d: error: {exc}", file=sys.stderr)
+        return EXIT_ERROR
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

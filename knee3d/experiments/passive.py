@@ -1,0 +1,180 @@
+"""Passive experiments: the unloaded passive path and in vitro style laxity tests.
+
+Assumptions (as in the cadaver rigs the calibration data come from; see docs/laxity.md):
+
+* muscles inactive; the flexion angle is held by the rig (its reaction is reported);
+* gravity is off by default: the specimen's weight is carried by the rig;
+* a compressive preload (default 20 N) acts along the tibial long axis at the tibial origin.
+  Without it the mid-flexion knee, where every bundle can be slack, has no unique equilibrium.
+
+Laxity is the displacement under load relative to the unloaded pose at the same flexion angle,
+all other DOFs free: for the drawer tests the translation of the tibial origin along the tibial
+anterior-posterior (floating) axis, in mm; for varus/valgus the change of adduction angle, for
+internal/external the change of internal rotation, in degrees. Each is positive in the direction
+of the applied load.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable, Iterable
+
+import numpy as np
+
+from ..equilibrium import (FREE, SEATED_GRAVITY, EquilibriumResult, PassiveKnee, SolverOptions, TibialLoad,
+                           solve_equilibrium, solve_with_continuation)
+from ..errors import Knee3dError
+
+MIN_FLEXION_DEG = 0.0
+MAX_FLEXION_DEG = 120.0
+
+
+@dataclass(frozen=True)
+class LaxityTest:
+    name: str
+    load_field: str  # TibialLoad field
+    sign: float
+    load_unit: str
+    displacement_unit: str
+
+
+LAXITY_TESTS = {
+    "anterior": LaxityTest("anterior", "anterior_force_N", +1.0, "N", "mm"),
+    "posterior": LaxityTest("posterior", "anterior_force_N", -1.0, "N", "mm"),
+    "varus": LaxityTest("varus", "varus_moment_Nm", +1.0, "N m", "deg"),
+    "valgus": LaxityTest("valgus", "varus_moment_Nm", -1.0, "N m", "deg"),
+    "internal": LaxityTest("internal", "internal_moment_Nm", +1.0, "N m", "deg"),
+    "external": LaxityTest("external", "internal_moment_Nm", -1.0, "N m", "deg"),
+}
+
+
+@dataclass(frozen=True)
+class PassiveConditions:
+    """The rig: compressive preload (N) along the tibial axis, and whether gravity acts
+    (seated posture, gravity along -x_F)."""
+
+    preload_N: float = 20.0
+    gravity: bool = False
+
+    @property
+    def gravity_vector(self):
+        return SEATED_GRAVITY if self.gravity else None
+
+    def base_load(self) -> TibialLoad:
+        return TibialLoad(compression_N=self.preload_N)
+
+
+def check_flexion_angles(angles_deg: Iterable[float]) -> np.ndarray:
+    a = np.asarray(list(angles_deg), float)
+    if a.size == 0:
+        raise Knee3dError("no flexion angles given")
+    if not np.all(np.isfinite(a)):
+        raise Knee3dError(f"flexion angles must be finite numbers, got {a}")
+    bad = a[(a < MIN_FLEXION_DEG) | (a > MAX_FLEXION_DEG)]
+    if bad.size:
+        raise Knee3dError(f"flexion angle {bad[0]:g} deg is outside the model's range "
+                          f"[{MIN_FLEXION_DEG:g}, {MAX_FLEXION_DEG:g}] deg")
+    return a
+
+
+def displacement(test: LaxityTest, loaded: EquilibriumResult, unloaded: EquilibriumResult) -> float:
+    """Laxity of ``loaded`` relative to ``unloaded`` (same angle), positive along the load."""
+    dq = loaded.q - unloaded.q
+    phi = unloaded.flexion_rad
+    if test.load_field == "anterior_force_N":
+        e_float = np.array([np.cos(phi), -np.sin(phi), 0.0])
+        return float(test.sign * (dq[:3] @ e_float) * 1e3)
+    idx = 4 if test.load_field == "varus_moment_Nm" else 5
+    return float(test.sign * np.degrees(dq[idx]))
+
+
+@dataclass
+class PassiveSweep:
+    """Solutions along flexion; ``results[i]`` belongs to ``flexion_deg[i]``."""
+
+    flexion_deg: np.ndarray
+    results: list
+    conditions: PassiveConditions
+    load: TibialLoad = TibialLoad()
+    knee: PassiveKnee | None = field(default=None, repr=False)
+
+
+def _continuation_start(knee, angle_rad, x, last_angle_rad, conditions, opts, max_gap_deg=10.0):
+    """Walk from the last converged angle to ``angle_rad`` in steps <= ``max_gap_deg``."""
+    if x is None:
+        return None
+    gap = np.degrees(abs(angle_rad - last_angle_rad))
+    n = int(np.ceil(gap / max_gap_deg))
+    for a in np.linspace(last_angle_rad, angle_rad, n + 1)[1:-1]:
+        r = solve_equilibrium(knee, a, conditions.base_load(), x, conditions.gravity_vector, opts)
+        if not r.converged:
+            return x
+        x = r.q[FREE]
+    return x
+
+
+def passive_path(knee: PassiveKnee, flexion_deg, conditions: PassiveConditions = PassiveConditions(),
+                 options: SolverOptions = SolverOptions(), progress: Callable | None = None,
+                 load: TibialLoad = TibialLoad()) -> PassiveSweep:
+    """Equilibria under the preload (plus ``load``) at each angle, by continuation from 0 deg."""
+    angles = check_flexion_angles(flexion_deg)
+    results = []
+    x, last = None, 0.0
+    total = conditions.base_load() + load
+    for a in angles:
+        rad = np.radians(a)
+        if x is None and a > 10.0:
+            # build a start by continuation from full extension
+            r0 = solve_equilibrium(knee, 0.0, conditions.base_load(), None, conditions.gravity_vector, options)
+            if r0.converged:
+                x, last = r0.q[FREE], 0.0
+        x = _continuation_start(knee, rad, x, last, conditions, options)
+        res = solve_with_continuation(knee, rad, total, x, conditions.gravity_vector, options)
+        if res.converged:
+            x, last = res.q[FREE], rad
+        results.append(res)
+        if progress:
+            progress(1)
+    return PassiveSweep(angles, results, conditions, load, knee)
+
+
+@dataclass
+class LaxityResult:
+    test: LaxityTest
+    load: float
+    flexion_deg: np.ndarray
+    displacement: np.ndarray  # mm or deg (nan where a solve failed)
+    loaded: list
+    unloaded: list
+    conditions: PassiveConditions
+
+
+def laxity(knee: PassiveKnee, test: str, load: float, flexion_deg, conditions: PassiveConditions = PassiveConditions(),
+           options: SolverOptions = SolverOptions(), progress: Callable | None = None,
+           unloaded: PassiveSweep | None = None) -> LaxityResult:
+    """Laxity ``test`` (see LAXITY_TESTS) under ``load`` (N or N m, >= 0) at each flexion angle."""
+    if test not in LAXITY_TESTS:
+        raise Knee3dError(f"unknown laxity test {test!r}; valid tests: {', '.join(LAXITY_TESTS)}")
+    if not np.isfinite(load) or load < 0:
+        raise Knee3dError(f"laxity load must be a finite magnitude >= 0 (its direction comes from the test), got {load}")
+    spec = LAXITY_TESTS[test]
+    angles = check_flexion_angles(flexion_deg)
+    if unloaded is None:
+        unloaded = passive_path(knee, angles, conditions, options)
+    extra = TibialLoad(**{spec.load_field: spec.sign * load})
+    disp = np.full(len(angles), np.nan)
+    loaded = []
+    for i, (a, u) in enumerate(zip(angles, unloaded.results)):
+        if not u.converged:
+            loaded.append(u)
+            if progress:
+                progress(1)
+            continue
+        res = solve_with_continuation(knee, np.radians(a), conditions.base_load() + extra, u.q[FREE],
+                                      conditions.gravity_vector, options)
+        loaded.append(res)
+        if res.converged:
+            disp[i] = displacement(spec, res, u)
+        if progress:
+            progress(1)
+    return LaxityResult(spec, float(load), angles, disp, loaded, unloaded.results, conditions)

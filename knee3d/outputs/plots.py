@@ -1,0 +1,114 @@
+"""Figures (matplotlib, imported lazily; rendered off-screen with the Agg backend)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+
+def _pyplot():
+    try:
+        import matplotlib
+    except ImportError as exc:  # pragma: no cover - matplotlib is a dependency
+        raise ImportError("knee3d figures need matplotlib: pip install matplotlib") from exc
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    return plt
+
+
+def plot_laxity(result, path, targets=None):
+    """Laxity against flexion, the bundles that carry the load, and experimental targets."""
+    plt = _pyplot()
+    fig, (ax, ax2) = plt.subplots(1, 2, figsize=(11, 4.2))
+    t = result.test
+    ax.plot(result.flexion_deg, result.displacement, "o-", color="C0", label="knee3d")
+    if targets:
+        sel = [x for x in targets if x.test == t.name and x.load == result.load]
+        if sel:
+            ax.errorbar([x.flexion_deg for x in sel], [x.value for x in sel], yerr=[x.spread for x in sel],
+                        fmt="s", color="k", capsize=3, label="cadaver data (pooled means, half-range)")
+    ax.set_xlabel("flexion (deg)")
+    ax.set_ylabel(f"{t.name} laxity ({t.displacement_unit})")
+    ax.set_title(f"{t.name} laxity under {result.load:g} {t.load_unit}")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    from ..parameters import LIGAMENT_NAMES
+    arr = np.array([r.state.ligaments.tensions if (r.state is not None and r.converged)
+                    else np.full(len(LIGAMENT_NAMES), np.nan) for r in result.loaded])
+    for i, n in enumerate(LIGAMENT_NAMES):
+        if np.nanmax(arr[:, i], initial=0.0) > 1.0:
+            ax2.plot(result.flexion_deg, arr[:, i], "o-", ms=3, label=n)
+    ax2.set_xlabel("flexion (deg)")
+    ax2.set_ylabel("bundle force (N)")
+    ax2.set_title("ligament forces under the load")
+    ax2.legend(fontsize=7, ncol=2)
+    ax2.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return Path(path)
+
+
+def plot_passive(rows, path):
+    """Passive path: coupled tibial motions, ligament and contact forces against flexion."""
+    plt = _pyplot()
+    from ..parameters import LIGAMENT_NAMES
+    f = np.array([r["flexion_deg"] for r in rows], float)
+    fig, axs = plt.subplots(1, 3, figsize=(15, 4.2))
+    ax = axs[0]
+    for k, lab in (("tibia_ap_mm", "AP (mm)"), ("tibia_pd_mm", "PD (mm)"), ("tibia_ml_mm", "ML (mm)"),
+                   ("tibia_adduction_deg", "adduction (deg)"), ("tibia_internal_rotation_deg", "internal rot. (deg)")):
+        ax.plot(f, [r[k] for r in rows], label=lab)
+    ax.set_title("tibial pose along the passive path")
+    ax.set_xlabel("flexion (deg)")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    ax = axs[1]
+    for n in LIGAMENT_NAMES:
+        v = np.array([r[f"lig_{n}_N"] for r in rows], float)
+        if np.nanmax(v, initial=0) > 0.5:
+            ax.plot(f, v, label=n)
+    ax.set_title("ligament forces")
+    ax.set_xlabel("flexion (deg)")
+    ax.set_ylabel("N")
+    ax.legend(fontsize=7, ncol=2)
+    ax.grid(alpha=0.3)
+    ax = axs[2]
+    for k in ("tf_medial_N", "tf_lateral_N"):
+        ax.plot(f, [r.get(k, np.nan) for r in rows], label=k)
+    ax.set_title("tibiofemoral contact forces")
+    ax.set_xlabel("flexion (deg)")
+    ax.set_ylabel("N")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return Path(path)
+
+
+def plot_calibration(res, path):
+    """Model laxity before and after calibration against every target."""
+    plt = _pyplot()
+    from ..experiments.passive import LAXITY_TESTS
+    fig, axs = plt.subplots(2, 3, figsize=(14, 7.5))
+    for ax, test in zip(axs.ravel(), LAXITY_TESTS):
+        idx = [i for i, t in enumerate(res.targets) if t.test == test]
+        if not idx:
+            ax.set_visible(False)
+            continue
+        a = [res.targets[i].flexion_deg for i in idx]
+        ax.errorbar(a, [res.targets[i].value for i in idx], yerr=[res.targets[i].spread for i in idx], fmt="s",
+                    color="k", capsize=3, label="data")
+        ax.plot(a, res.model_before[idx], "o--", color="C1", label="start")
+        ax.plot(a, res.model_after[idx], "o-", color="C0", label="calibrated")
+        ax.set_title(f"{test} ({res.targets[idx[0]].load:g} {LAXITY_TESTS[test].load_unit})")
+        ax.set_xlabel("flexion (deg)")
+        ax.set_ylabel(LAXITY_TESTS[test].displacement_unit)
+        ax.grid(alpha=0.3)
+    axs[0, 0].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return Path(path)

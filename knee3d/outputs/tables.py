@@ -1,0 +1,93 @@
+"""CSV tables of solved states (degrees and millimetres at this edge; SI inside)."""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import numpy as np
+
+from ..equilibrium import EquilibriumResult, PassiveKnee
+
+
+def tibial_pose_columns(result: EquilibriumResult) -> dict:
+    """Tibial translation of the origin resolved on the flexed clinical axes (mm) and angles (deg).
+
+    ap: along the floating axis Rz(-phi) x_F (anterior +); pd: along Rz(-phi) y_F (proximal +);
+    ml: along z_F (lateral +). Equal to the Grood & Suntay components at zero adduction.
+    """
+    q = result.q
+    phi = q[3]
+    c, s = np.cos(phi), np.sin(phi)
+    t = q[:3]
+    return {
+        "tibia_ap_mm": 1e3 * (c * t[0] - s * t[1]),
+        "tibia_pd_mm": 1e3 * (s * t[0] + c * t[1]),
+        "tibia_ml_mm": 1e3 * t[2],
+        "tibia_adduction_deg": np.degrees(q[4]),
+        "tibia_internal_rotation_deg": np.degrees(q[5]),
+    }
+
+
+def state_columns(knee: PassiveKnee, result: EquilibriumResult) -> dict:
+    """Convergence, pose, ligament and contact columns of one solved state."""
+    row = {
+        "flexion_deg": np.degrees(result.flexion_rad),
+        "converged": bool(result.converged),
+        "status": result.status,
+        "iterations": result.iterations,
+        "residual_norm": result.residual_norm,
+        "force_residual_N": result.force_residual_N,
+        "moment_residual_Nm": result.moment_residual_Nm,
+    }
+    row.update(tibial_pose_columns(result))
+    st = result.state
+    names = knee.ligaments.names
+    if st is None:
+        for n in names:
+            row[f"lig_{n}_N"] = np.nan
+            row[f"lig_{n}_strain"] = np.nan
+        return row
+    for n, T, e in zip(names, st.ligaments.tensions, st.ligaments.strains):
+        row[f"lig_{n}_N"] = T
+        row[f"lig_{n}_strain"] = e
+    con = st.contact
+    for i, comp in enumerate(knee.contact.names):
+        row[f"tf_{comp}_N"] = con.force[i]
+    row["tf_total_N"] = float(con.force.sum())
+    for i, comp in enumerate(knee.contact.names):
+        row[f"tf_{comp}_depth_mm"] = 1e3 * con.depth[i]
+        row[f"tf_{comp}_depth_ratio"] = con.depth_ratio[i]
+        row[f"tf_{comp}_area_mm2"] = 1e6 * con.area[i]
+        for axis, v in zip("xyz", con.femur_points[i]):
+            row[f"tf_{comp}_point_{axis}_mm"] = 1e3 * v
+    row["flexion_moment_Nm"] = result.flexion_moment_Nm
+    return row
+
+
+def _fmt(v):
+    if isinstance(v, (bool, np.bool_)):
+        return "true" if v else "false"
+    if isinstance(v, (float, np.floating)):
+        return "nan" if not np.isfinite(v) else f"{float(v):.9g}"
+    return str(v)
+
+
+def write_csv(rows: list[dict], path: str | Path) -> Path:
+    """Rows of dicts with the same keys (the first row sets the column order)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    keys = list(rows[0])
+    for r in rows[1:]:
+        keys += [k for k in r if k not in keys]
+    with path.open("w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(keys)
+        for r in rows:
+            w.writerow([_fmt(r.get(k, np.nan)) for k in keys])
+    return path
+
+
+def read_csv(path: str | Path) -> list[dict]:
+    with Path(path).open() as fh:
+        return list(csv.DictReader(fh))

@@ -1,0 +1,490 @@
+"""Knee parameters: frozen, typed dataclasses loaded from (and saved to) TOML.
+
+The packaged default is ``knee3d/data/default.toml``; it is the output of
+``knee3d calibrate-ligaments`` run on ``knee3d/data/lenhart2015-base.toml`` (the uncalibrated knee
+assembled from Lenhart et al. 2015), and every number carries its source in a TOML comment.
+Loading validates every field and raises :class:`~knee3d.errors.ParameterError` naming the field
+and the file. A perturbed knee is a copy: ``params.with_value("ligaments.aAC.stiffness", 5e3)``
+(``dataclasses.replace`` underneath).
+
+Units: SI inside (m, N, Pa, rad). The file uses the same units, except angles in degrees (keys
+ending in ``_deg``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import re
+import tomllib
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+
+from .errors import ParameterError
+
+LIGAMENT_NAMES = ("aAC", "pAC", "aPC", "pPC", "aMC", "cMC", "pMC", "aCM", "pCM", "LCL", "mCAP", "lCAP")
+COMPARTMENTS = ("medial", "lateral")
+DEFAULT_FILE = "default.toml"
+BASE_FILE = "lenhart2015-base.toml"
+_MAX_POINT_DISTANCE_M = 0.6  # beyond this a "metre" coordinate is almost surely mm
+
+
+@dataclass(frozen=True)
+class Ligament:
+    """One ligament bundle: Blankevoort (1991) law on a straight line femur -> tibia.
+
+    stiffness: N per unit strain; reference_strain: strain at the reference pose (full
+    extension, q = 0), which sets the slack length L0 = L_ref / (1 + reference_strain).
+    """
+
+    name: str
+    stiffness: float
+    reference_strain: float
+    femur_point_m: tuple[float, float, float]
+    tibia_point_m: tuple[float, float, float]
+
+
+@dataclass(frozen=True)
+class LigamentLaw:
+    """transition_strain = 2 eps_l: end of the quadratic toe region (OpenSim's name)."""
+
+    transition_strain: float = 0.06
+
+
+@dataclass(frozen=True)
+class ContactCompartment:
+    """Thin elastic layer on a rigid foundation (An et al. 1990; Blankevoort et al. 1991)."""
+
+    youngs_modulus: float  # Pa
+    poissons_ratio: float
+    layer_thickness: float  # m, total (femoral + tibial cartilage)
+
+    @property
+    def aggregate_modulus(self) -> float:
+        """K = (1 - nu) E / ((1 + nu)(1 - 2 nu)), the confined-compression modulus."""
+        nu = self.poissons_ratio
+        return (1.0 - nu) * self.youngs_modulus / ((1.0 + nu) * (1.0 - 2.0 * nu))
+
+
+@dataclass(frozen=True)
+class Condyle:
+    """Femoral condyle articular surface: the ellipsoid fitted to the subchondral bone with
+    the femoral cartilage thickness added to each semi-axis (a second-order surface)."""
+
+    center_m: tuple[float, float, float]
+    bone_semi_axes_m: tuple[float, float, float]
+    cartilage_thickness_m: float
+
+    @property
+    def semi_axes_m(self) -> tuple[float, float, float]:
+        return tuple(a + self.cartilage_thickness_m for a in self.bone_semi_axes_m)
+
+
+@dataclass(frozen=True)
+class Plateau:
+    """Tibial plateau: a plane in T through ``centroid_m``, descending posteriorly by
+    ``posterior_slope`` and toward the periphery of its compartment by ``frontal_slope`` (rad)."""
+
+    centroid_m: tuple[float, float, float]
+    posterior_slope: float
+    frontal_slope: float
+
+
+@dataclass(frozen=True)
+class Shank:
+    """Shank + foot (ankle neutral) lumped on the tibia: mass and centre of mass in T."""
+
+    mass_kg: float
+    com_m: tuple[float, float, float]
+
+
+@dataclass(frozen=True)
+class KneeParameters:
+    ligaments: tuple[Ligament, ...]
+    ligament_law: LigamentLaw
+    contact: dict  # compartment -> ContactCompartment (read-only by convention)
+    condyles: dict  # compartment -> Condyle
+    plateaus: dict  # compartment -> Plateau
+    shank: Shank
+    sources: tuple = field(default=(), compare=False, repr=False)  # (path, comment) pairs
+    header: str = field(default="", compare=False, repr=False)
+    source_file: str = field(default="", compare=False)
+
+    @property
+    def ligament_names(self) -> tuple[str, ...]:
+        return tuple(lig.name for lig in self.ligaments)
+
+    def ligament(self, name: str) -> Ligament:
+        for lig in self.ligaments:
+            if lig.name == name:
+                return lig
+        raise KeyError(f"no ligament bundle {name!r}; valid names: {', '.join(self.ligament_names)}")
+
+    # ----- dotted paths, for calibration and sensitivity -------------------------------------
+    def get_value(self, path: str):
+        obj = self
+        for part in path.split("."):
+            obj = _child(obj, part, path)
+        return obj
+
+    def with_value(self, path: str, value) -> "KneeParameters":
+        """A copy with the field at ``path`` (e.g. ``ligaments.aAC.reference_strain``) replaced."""
+        parts = path.split(".")
+        new = _replace_path(self, parts, value, path)
+        _validate(new, new.source_file or "<in memory>")
+        return new
+
+    def source_of(self, path: str) -> str:
+        return dict(self.sources).get(path, "")
+
+
+def _child(obj, part, path):
+    if isinstance(obj, KneeParameters) and part == "ligaments":
+        return _LigamentView(obj)
+    if isinstance(obj, _LigamentView):
+        try:
+            return obj.params.ligament(part)
+        except KeyError as exc:
+            raise KeyError(f"{path}: {exc.args[0]}") from None
+    if isinstance(obj, dict):
+        if part not in obj:
+            raise KeyError(f"{path}: no {part!r}; valid: {', '.join(obj)}")
+        return obj[part]
+    if dataclasses.is_dataclass(obj):
+        names = [f.name for f in dataclasses.fields(obj)]
+        if part in names:
+            return getattr(obj, part)
+        if part.endswith("_deg") and part[:-4] in names:
+            return math.degrees(getattr(obj, part[:-4]))
+        raise KeyError(f"{path}: no field {part!r}; valid: {', '.join(names)}")
+    raise KeyError(f"{path}: cannot descend into {part!r}")
+
+
+@dataclass(frozen=True)
+class _LigamentView:
+    params: KneeParameters
+
+
+def _replace_path(obj, parts, value, path):
+    head, rest = parts[0], parts[1:]
+    if isinstance(obj, KneeParameters) and head == "ligaments":
+        if not rest:
+            raise KeyError(f"{path}: name a bundle")
+        lig = obj.ligament(rest[0])
+        new_lig = _replace_path(lig, rest[1:], value, path) if rest[1:] else value
+        ligs = tuple(new_lig if l.name == lig.name else l for l in obj.ligaments)
+        return dataclasses.replace(obj, ligaments=ligs)
+    if isinstance(obj, dict):
+        if head not in obj:
+            raise KeyError(f"{path}: no {head!r}; valid: {', '.join(obj)}")
+        new = dict(obj)
+        new[head] = _replace_path(obj[head], rest, value, path) if rest else value
+        return new
+    names = [f.name for f in dataclasses.fields(obj)]
+    if head.endswith("_deg") and head[:-4] in names and not rest:
+        return dataclasses.replace(obj, **{head[:-4]: math.radians(float(value))})
+    if head not in names:
+        raise KeyError(f"{path}: no field {head!r}; valid: {', '.join(names)}")
+    if rest:
+        return dataclasses.replace(obj, **{head: _replace_path(getattr(obj, head), rest, value, path)})
+    old = getattr(obj, head)
+    if isinstance(old, tuple):
+        value = tuple(float(v) for v in value)
+    elif isinstance(old, float):
+        value = float(value)
+    return dataclasses.replace(obj, **{head: value})
+
+
+# ----------------------------------------------------------------------------------------------
+# loading
+# ----------------------------------------------------------------------------------------------
+
+def default_parameter_path() -> Path:
+    return Path(str(resources.files("knee3d") / "data" / DEFAULT_FILE))
+
+
+def base_parameter_path() -> Path:
+    return Path(str(resources.files("knee3d") / "data" / BASE_FILE))
+
+
+def load_parameters(path: str | Path | None = None) -> KneeParameters:
+    """Load and validate a knee parameter file (the packaged default when ``path`` is None)."""
+    path = Path(path) if path is not None else default_parameter_path()
+    where = str(path)
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise ParameterError(f"{where}: cannot read parameter file ({exc.strerror})") from None
+    try:
+        raw = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ParameterError(f"{where}: not valid TOML: {exc}") from None
+    params = _from_dict(raw, where)
+    header, sources = _read_comments(text)
+    params = dataclasses.replace(params, sources=tuple(sources.items()), header=header,
+                                 source_file=where)
+    _validate(params, where)
+    return params
+
+
+class _Table:
+    """Pops keys from a TOML table and complains about what is missing, wrong or unknown."""
+
+    def __init__(self, raw, name, where):
+        if not isinstance(raw, dict):
+            raise ParameterError(f"{where}: [{name}] must be a table")
+        self.raw, self.name, self.where = dict(raw), name, where
+
+    def _err(self, key, msg):
+        return ParameterError(f"{self.where}: {self.name}.{key}: {msg}")
+
+    def number(self, key, default=None):
+        if key not in self.raw:
+            if default is not None:
+                return float(default)
+            raise self._err(key, "missing")
+        v = self.raw.pop(key)
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise self._err(key, f"must be a number, got {v!r}")
+        v = float(v)
+        if not math.isfinite(v):
+            raise self._err(key, f"must be finite, got {v}")
+        return v
+
+    def vector(self, key, n=3):
+        if key not in self.raw:
+            raise self._err(key, "missing")
+        v = self.raw.pop(key)
+        if not isinstance(v, list) or len(v) != n:
+            raise self._err(key, f"must be a list of {n} numbers, got {v!r}")
+        out = []
+        for x in v:
+            if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(float(x)):
+                raise self._err(key, f"must hold {n} finite numbers, got {v!r}")
+            out.append(float(x))
+        return tuple(out)
+
+    def table(self, key):
+        if key not in self.raw:
+            raise self._err(key, "missing table")
+        return _Table(self.raw.pop(key), f"{self.name}.{key}" if self.name else key, self.where)
+
+    def done(self):
+        if self.raw:
+            key = sorted(self.raw)[0]
+            hint = ""
+            m = re.match(r"(.*)_(mm|cm|kN|MPa|GPa|rad|deg)$", key)
+            if m:
+                hint = " (units are fixed by the key name: SI, angles in _deg)"
+            raise self._err(key, f"unknown key{hint}")
+
+
+def _from_dict(raw: dict, where: str) -> KneeParameters:
+    top = _Table(raw, "", where)
+    top.raw.pop("meta", None)
+    law_t = top.table("ligament_law")
+    law = LigamentLaw(transition_strain=law_t.number("transition_strain"))
+    law_t.done()
+    ligs_t = top.table("ligaments")
+    missing = [n for n in LIGAMENT_NAMES if n not in ligs_t.raw]
+    if missing:
+        raise ParameterError(f"{where}: ligaments: missing bundle(s) {', '.join(missing)} "
+                             f"(knee3d needs all 12: {', '.join(LIGAMENT_NAMES)})")
+    ligaments = []
+    for name in LIGAMENT_NAMES:
+        t = ligs_t.table(name)
+        ligaments.append(Ligament(name, t.number("stiffness"), t.number("reference_strain"),
+                                  t.vector("femur_point_m"), t.vector("tibia_point_m")))
+        t.done()
+    if ligs_t.raw:
+        raise ParameterError(f"{where}: ligaments.{sorted(ligs_t.raw)[0]}: unknown bundle; "
+                             f"valid names: {', '.join(LIGAMENT_NAMES)}")
+    contact, condyles, plateaus = {}, {}, {}
+    c_t, f_t, p_t = top.table("contact"), top.table("condyles"), top.table("plateaus")
+    for comp in COMPARTMENTS:
+        t = c_t.table(comp)
+        contact[comp] = ContactCompartment(t.number("youngs_modulus"), t.number("poissons_ratio"),
+                                           t.number("layer_thickness"))
+        t.done()
+        t = f_t.table(comp)
+        condyles[comp] = Condyle(t.vector("center_m"), t.vector("bone_semi_axes_m"),
+                                 t.number("cartilage_thickness_m"))
+        t.done()
+        t = p_t.table(comp)
+        plateaus[comp] = Plateau(t.vector("centroid_m"), math.radians(t.number("posterior_slope_deg")),
+                                 math.radians(t.number("frontal_slope_deg")))
+        t.done()
+    for t in (c_t, f_t, p_t):
+        t.done()
+    s_t = top.table("shank")
+    shank = Shank(s_t.number("mass_kg"), s_t.vector("com_m"))
+    s_t.done()
+    top.done()
+    return KneeParameters(tuple(ligaments), law, contact, condyles, plateaus, shank)
+
+
+def _validate(p: KneeParameters, where: str) -> None:
+    def bad(path, msg):
+        raise ParameterError(f"{where}: {path}: {msg}")
+
+    def finite(path, v):
+        vals = v if isinstance(v, tuple) else (v,)
+        if any(not math.isfinite(x) for x in vals):
+            bad(path, f"must be finite, got {v}")
+
+    def point(path, v):
+        finite(path, v)
+        if math.sqrt(sum(x * x for x in v)) > _MAX_POINT_DISTANCE_M:
+            bad(path, f"{v} is more than {_MAX_POINT_DISTANCE_M} m from the knee origin "
+                      "(coordinates are in metres, not mm)")
+
+    if sorted(p.ligament_names) != sorted(LIGAMENT_NAMES) or len(p.ligaments) != 12:
+        bad("ligaments", f"need exactly the 12 bundles {', '.join(LIGAMENT_NAMES)}")
+    eps_t = p.ligament_law.transition_strain
+    finite("ligament_law.transition_strain", eps_t)
+    if not 0.0 < eps_t < 0.5:
+        bad("ligament_law.transition_strain", f"must lie in (0, 0.5), got {eps_t}")
+    for lig in p.ligaments:
+        base = f"ligaments.{lig.name}"
+        finite(f"{base}.stiffness", lig.stiffness)
+        if lig.stiffness <= 0:
+            bad(f"{base}.stiffness", f"must be positive (N per unit strain), got {lig.stiffness}")
+        finite(f"{base}.reference_strain", lig.reference_strain)
+        if not -0.9 < lig.reference_strain < 1.0:
+            bad(f"{base}.reference_strain", f"must lie in (-0.9, 1.0), got {lig.reference_strain}")
+        point(f"{base}.femur_point_m", lig.femur_point_m)
+        point(f"{base}.tibia_point_m", lig.tibia_point_m)
+        if lig.femur_point_m == lig.tibia_point_m:
+            bad(base, "femur and tibia attachments coincide")
+    for comp in COMPARTMENTS:
+        c = p.contact[comp]
+        for name in ("youngs_modulus", "poissons_ratio", "layer_thickness"):
+            finite(f"contact.{comp}.{name}", getattr(c, name))
+        if c.youngs_modulus <= 0:
+            bad(f"contact.{comp}.youngs_modulus", f"must be positive (Pa), got {c.youngs_modulus}")
+        if not 0.0 <= c.poissons_ratio < 0.5:
+            bad(f"contact.{comp}.poissons_ratio", f"must lie in [0, 0.5), got {c.poissons_ratio}")
+        if not 0.0 < c.layer_thickness < 0.05:
+            bad(f"contact.{comp}.layer_thickness", f"must lie in (0, 0.05) m, got {c.layer_thickness}")
+        f = p.condyles[comp]
+        point(f"condyles.{comp}.center_m", f.center_m)
+        finite(f"condyles.{comp}.bone_semi_axes_m", f.bone_semi_axes_m)
+        if min(f.bone_semi_axes_m) <= 0 or max(f.bone_semi_axes_m) > 0.2:
+            bad(f"condyles.{comp}.bone_semi_axes_m", f"must lie in (0, 0.2] m, got {f.bone_semi_axes_m}")
+        finite(f"condyles.{comp}.cartilage_thickness_m", f.cartilage_thickness_m)
+        if not 0.0 <= f.cartilage_thickness_m < 0.02:
+            bad(f"condyles.{comp}.cartilage_thickness_m", f"must lie in [0, 0.02) m, got {f.cartilage_thickness_m}")
+        pl = p.plateaus[comp]
+        point(f"plateaus.{comp}.centroid_m", pl.centroid_m)
+        for name in ("posterior_slope", "frontal_slope"):
+            v = getattr(pl, name)
+            finite(f"plateaus.{comp}.{name}_deg", v)
+            if abs(v) > math.radians(30):
+                bad(f"plateaus.{comp}.{name}_deg", f"must lie within +-30 deg, got {math.degrees(v):.3g}")
+    finite("shank.mass_kg", p.shank.mass_kg)
+    if not 0.0 <= p.shank.mass_kg < 50:
+        bad("shank.mass_kg", f"must lie in [0, 50) kg, got {p.shank.mass_kg}")
+    point("shank.com_m", p.shank.com_m)
+
+
+# ----------------------------------------------------------------------------------------------
+# comments (sources) and saving
+# ----------------------------------------------------------------------------------------------
+
+_TABLE_RE = re.compile(r"^\s*\[([^\]]+)\]\s*(#.*)?$")
+_KEY_RE = re.compile(r"^\s*([A-Za-z0-9_]+)\s*=\s*(.*?)\s*(#\s*(.*))?$")
+
+
+def _read_comments(text: str) -> tuple[str, dict]:
+    """Header comment block and the trailing comment of every ``key = value`` line.
+
+    The values themselves are read by tomllib; this only keeps the sources so that a file
+    written back (e.g. by calibration) still says where each number came from.
+    """
+    header_lines, sources, table = [], {}, ""
+    in_header = True
+    for line in text.splitlines():
+        if in_header and line.startswith("#"):
+            header_lines.append(line[1:].strip() if len(line) > 1 else "")
+            continue
+        in_header = False
+        m = _TABLE_RE.match(line)
+        if m:
+            table = m.group(1).strip()
+            if m.group(2):
+                sources[table] = m.group(2)[1:].strip()
+            continue
+        m = _KEY_RE.match(line)
+        if m and m.group(4) and '"' not in m.group(2):
+            sources[f"{table}.{m.group(1)}" if table else m.group(1)] = m.group(4).strip()
+    return "\n".join(header_lines), sources
+
+
+def _fmt(v) -> str:
+    if isinstance(v, tuple):
+        return "[" + ", ".join(_fmt(x) for x in v) + "]"
+    if isinstance(v, float):
+        return repr(round(v, 12))
+    if isinstance(v, str):
+        return '"' + v.replace('"', '\\"') + '"'
+    return repr(v)
+
+
+def to_toml(p: KneeParameters, header: str | None = None, sources: dict | None = None) -> str:
+    """Serialize to the packaged TOML layout, with each number's source as a comment."""
+    src = dict(p.sources)
+    src.update(sources or {})
+    head = p.header if header is None else header
+    lines = [("# " + h).rstrip() for h in head.splitlines()] + [""]
+
+    def table(name):
+        lines.append("")
+        c = src.get(name)
+        lines.append(f"[{name}]" + (f"  # {c}" if c else ""))
+
+    def kv(tab, key, value):
+        c = src.get(f"{tab}.{key}")
+        lines.append(f"{key} = {_fmt(value)}" + (f"  # {c}" if c else ""))
+
+    table("ligament_law")
+    kv("ligament_law", "transition_strain", p.ligament_law.transition_strain)
+    for lig in p.ligaments:
+        t = f"ligaments.{lig.name}"
+        table(t)
+        kv(t, "stiffness", lig.stiffness)
+        kv(t, "reference_strain", lig.reference_strain)
+        kv(t, "femur_point_m", lig.femur_point_m)
+        kv(t, "tibia_point_m", lig.tibia_point_m)
+    for comp in COMPARTMENTS:
+        t = f"contact.{comp}"
+        c = p.contact[comp]
+        table(t)
+        kv(t, "youngs_modulus", c.youngs_modulus)
+        kv(t, "poissons_ratio", c.poissons_ratio)
+        kv(t, "layer_thickness", c.layer_thickness)
+    for comp in COMPARTMENTS:
+        t = f"condyles.{comp}"
+        f = p.condyles[comp]
+        table(t)
+        kv(t, "center_m", f.center_m)
+        kv(t, "bone_semi_axes_m", f.bone_semi_axes_m)
+        kv(t, "cartilage_thickness_m", f.cartilage_thickness_m)
+    for comp in COMPARTMENTS:
+        t = f"plateaus.{comp}"
+        pl = p.plateaus[comp]
+        table(t)
+        kv(t, "centroid_m", pl.centroid_m)
+        kv(t, "posterior_slope_deg", math.degrees(pl.posterior_slope))
+        kv(t, "frontal_slope_deg", math.degrees(pl.frontal_slope))
+    table("shank")
+    kv("shank", "mass_kg", p.shank.mass_kg)
+    kv("shank", "com_m", p.shank.com_m)
+    return "\n".join(lines).lstrip("\n") + "\n"
+
+
+def save_parameters(p: KneeParameters, path: str | Path, header: str | None = None,
+                    sources: dict | None = None) -> Path:
+    path = Path(path)
+    path.write_text(to_toml(p, header, sources))
+    return path

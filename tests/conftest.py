@@ -1,0 +1,41 @@
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, settings
+
+from knee3d.equilibrium import PassiveKnee
+from knee3d.parameters import base_parameter_path, default_parameter_path, load_parameters
+
+settings.register_profile("knee3d", derandomize=True, max_examples=25, deadline=None,
+                          suppress_health_check=[HealthCheck.too_slow])
+settings.load_profile("knee3d")
+
+
+@pytest.fixture(scope="session")
+def params():
+    return load_parameters(default_parameter_path())
+
+
+@pytest.fixture(scope="session")
+def base_params():
+    return load_parameters(base_parameter_path())
+
+
+@pytest.fixture(scope="session")
+def knee(params):
+    return PassiveKnee(params)
+
+
+@pytest.fixture
+def rng():
+    return np.random.default_rng(12345)
+
+
+def central_difference(fun, x, h):
+    """Column j = (fun(x + h e_j) - fun(x - h e_j)) / 2h, for vector- or scalar-valued fun."""
+    x = np.asarray(x, float)
+    cols = []
+    for j in range(x.size):
+        e = np.zeros_like(x)
+        e[j] = h
+        cols.append((np.asarray(fun(x + e)) - np.asarray(fun(x - e))) / (2 * h))
+    return np.stack(cols, axis=-1)

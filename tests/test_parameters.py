@@ -1,0 +1,113 @@
+import dataclasses
+import math
+import re
+
+import pytest
+
+from knee3d.errors import ParameterError
+from knee3d.parameters import (LIGAMENT_NAMES, base_parameter_path, default_parameter_path, load_parameters,
+                               to_toml)
+
+
+def _write(tmp_path, text):
+    p = tmp_path / "knee.toml"
+    p.write_text(text)
+    return p
+
+
+def _edit(pattern, repl, path=None, count=1):
+    text = (path or base_parameter_path()).read_text()
+    new, n = re.subn(pattern, repl, text, count=count, flags=re.M)
+    assert n == count, pattern
+    return new
+
+
+def test_default_and_base_load_with_all_bundles():
+    for path in (default_parameter_path(), base_parameter_path()):
+        p = load_parameters(path)
+        assert p.ligament_names == LIGAMENT_NAMES
+        assert set(p.contact) == {"medial", "lateral"}
+        # every ligament number carries its source
+        for lig in p.ligaments:
+            assert p.source_of(f"ligaments.{lig.name}.stiffness")
+            assert p.source_of(f"ligaments.{lig.name}.reference_strain")
+
+
+def test_default_is_the_calibration_output():
+    text = default_parameter_path().read_text()
+    assert "OUTPUT of `knee3d calibrate-ligaments`" in text
+
+
+def test_parameters_are_frozen_and_perturbed_by_copy(params):
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        params.ligaments[0].stiffness = 1.0
+    new = params.with_value("ligaments.aAC.stiffness", 6000.0)
+    assert new.ligament("aAC").stiffness == 6000.0
+    assert params.ligament("aAC").stiffness != 6000.0
+    assert new.ligament("pAC") == params.ligament("pAC")
+    new2 = params.with_value("contact.medial.youngs_modulus", 7e6)
+    assert new2.contact["medial"].youngs_modulus == 7e6 and params.contact["medial"].youngs_modulus == 5e6
+    new3 = params.with_value("plateaus.lateral.posterior_slope_deg", 5.0)
+    assert math.isclose(new3.plateaus["lateral"].posterior_slope, math.radians(5.0))
+    assert math.isclose(new3.get_value("plateaus.lateral.posterior_slope_deg"), 5.0)
+
+
+def test_bad_paths_list_valid_names(params):
+    with pytest.raises(KeyError, match="valid names: aAC"):
+        params.get_value("ligaments.ACL.stiffness")
+    with pytest.raises(KeyError, match="valid: name, stiffness"):
+        params.with_value("ligaments.aAC.stifness", 1.0)
+
+
+def test_perturbation_is_validated(params):
+    with pytest.raises(ParameterError, match="ligaments.aAC.stiffness"):
+        params.with_value("ligaments.aAC.stiffness", -10.0)
+
+
+def test_round_trip(tmp_path, params):
+    p = _write(tmp_path, to_toml(params))
+    again = load_parameters(p)
+    assert again == params
+    assert again.source_of("ligaments.LCL.stiffness") == params.source_of("ligaments.LCL.stiffness")
+
+
+@pytest.mark.parametrize("pattern, repl, field", [
+    (r"^stiffness = 4920.0", "stiffness = -4920.0", "ligaments.aAC.stiffness"),
+    (r"^reference_strain = -0.1117", "reference_strain = nan", "ligaments.aAC.reference_strain"),
+    (r"^youngs_modulus = 5000000.0", "youngs_modulus = 0.0", "contact.medial.youngs_modulus"),
+    (r"^poissons_ratio = 0.45", "poissons_ratio = 0.5", "contact.medial.poissons_ratio"),
+    (r"^femur_point_m = \[-2e-05, 0.00221, 0.00404\]", "femur_point_m = [-0.02, 2.21, 4.04]",
+     "ligaments.aAC.femur_point_m"),
+    (r"^femur_point_m = \[-2e-05", "femur_point_mm = [-2e-05", "ligaments.aAC.femur_point_m"),
+    (r"^tibia_point_m = \[0.01573, -0.02113, -0.00275\]", "tibia_point_m = [0.01573, -0.02113]",
+     "ligaments.aAC.tibia_point_m"),
+    (r"^mass_kg = .*$", "mass_kg = \"heavy\"", "shank.mass_kg"),
+    (r"^transition_strain = 0.06", "transition_strain = 0.06\nfoo = 1", "ligament_law.foo"),
+])
+def test_bad_file_names_field_and_file(tmp_path, pattern, repl, field):
+    p = _write(tmp_path, _edit(pattern, repl))
+    with pytest.raises(ParameterError) as exc:
+        load_parameters(p)
+    msg = str(exc.value)
+    assert str(p) in msg
+    assert field in msg
+
+
+def test_missing_bundle(tmp_path):
+    text = base_parameter_path().read_text()
+    start = text.index("[ligaments.LCL]")
+    end = text.index("[ligaments.mCAP]")
+    p = _write(tmp_path, text[:start] + text[end:])
+    with pytest.raises(ParameterError, match=r"missing bundle\(s\) LCL"):
+        load_parameters(p)
+
+
+def test_unknown_bundle_and_bad_toml(tmp_path):
+    p = _write(tmp_path, base_parameter_path().read_text() + "\n[ligaments.ALL]\nstiffness = 1.0\n")
+    with pytest.raises(ParameterError, match="ligaments.ALL: unknown bundle"):
+        load_parameters(p)
+    p = _write(tmp_path, "[ligament_law\n")
+    with pytest.raises(ParameterError, match="not valid TOML"):
+        load_parameters(p)
+    with pytest.raises(ParameterError, match="cannot read"):
+        load_parameters(tmp_path / "nope.toml")
