@@ -113,12 +113,14 @@ def cmd_laxity(args) -> int:
 
 def cmd_calibrate(args) -> int:
     from .experiments.calibration import (calibrate_ligaments, calibrated_header, calibrated_sources,
-                                          calibration_report, default_laxity_data_path, load_laxity_targets)
+                                          calibration_report, default_laxity_data_path,
+                                          load_laxity_targets, model_laxities)
     from .outputs.plots import plot_calibration
     from .parameters import base_parameter_path, load_parameters, save_parameters
     params = load_parameters(args.params or base_parameter_path())
     data = args.data or default_laxity_data_path()
-    targets = load_laxity_targets(data)
+    targets = load_laxity_targets(data, tests=[t.strip() for t in args.tests.split(",") if t.strip()])
+    everything = load_laxity_targets(data)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     bar = None
@@ -137,8 +139,11 @@ def cmd_calibrate(args) -> int:
         bar.close()
     save_parameters(res.params, out, calibrated_header(res, str(data)), calibrated_sources(res))
     report = out.with_suffix(".report.md")
-    report.write_text(calibration_report(res, out.name, Path(data).name))
-    plot_calibration(res, out.with_suffix(".report.png"))
+    # predictions for every target in the file, fitted or not
+    pred_before, _ = model_laxities(res.initial, everything, _conditions(args))
+    pred_after, _ = model_laxities(res.params, everything, _conditions(args))
+    report.write_text(calibration_report(res, out.name, Path(data).name, everything, pred_before, pred_after))
+    plot_calibration(res, out.with_suffix(".report.png"), everything, pred_before, pred_after)
     print(f"wrote {out}, {report} and {out.with_suffix('.report.png')}")
     print(f"normalized RMS laxity error: {res.rms_normalized(res.model_before):.3f} -> "
           f"{res.rms_normalized(res.model_after):.3f}; {res.message}")
@@ -187,6 +192,9 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--data", default=None, help="laxity data CSV (default: the packaged copy of the pooled cadaver data)")
     sp.add_argument("--out", required=True, help="parameter file to write (plus .report.md and .report.png)")
     sp.add_argument("--fit-stiffness", action="store_true", help="also fit one stiffness scale per ligament group")
+    from .experiments.calibration import DEFAULT_FIT_TESTS
+    sp.add_argument("--tests", default=",".join(DEFAULT_FIT_TESTS),
+                    help="laxity tests to fit, comma separated (default: all but external rotation, see docs/laxity.md)")
     sp.add_argument("--max-evaluations", type=int, default=400, help="limit on laxity-set evaluations")
     sp.add_argument("--prior-sigma", type=float, default=0.03,
                     help="strain deviation from the starting reference strain that costs as much as one target spread")

@@ -27,15 +27,21 @@ def _increase(res, names):
 
 
 def test_drawer_laxity_is_mm_scale_and_carried_by_the_cruciates(knee, unloaded):
+    """The ACL is the primary restraint to anterior drawer at every angle, the PCL to posterior
+    drawer once it is taut (>= 30 deg; at full extension the default PCL is slack, as in Lenhart
+    2015, and the posterior oblique ligament, LCL and capsule hold the tibia)."""
     ant = laxity(knee, "anterior", 100.0, ANGLES, unloaded=unloaded)
     post = laxity(knee, "posterior", 100.0, ANGLES, unloaded=unloaded)
-    for res, carriers, others in ((ant, ("aAC", "pAC"), ("aPC", "pPC", "LCL", "aMC", "cMC", "pMC")),
-                                  (post, ("aPC", "pPC"), ("aAC", "pAC", "LCL", "aMC", "cMC", "pMC"))):
+    flexed = ANGLES >= 30
+    for res, carriers, where in ((ant, ("aAC", "pAC"), ANGLES >= 0), (post, ("aPC", "pPC"), flexed)):
         assert all(r.converged for r in res.loaded)
         assert np.all((res.displacement > 0.5) & (res.displacement < 15.0)), res.displacement
-        carried = _increase(res, carriers)
-        for o in others:
-            assert np.all(carried > _increase(res, (o,))), o
+        carried = _increase(res, carriers)[where]
+        for o in IDX:
+            if o not in carriers:
+                assert np.all(carried > _increase(res, (o,))[where]), o
+        # and the carriers take most of the applied 100 N drawer force
+        assert np.all(carried > 50.0)
 
 
 def test_varus_valgus_resisted_by_the_collaterals(knee, unloaded):

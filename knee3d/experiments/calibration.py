@@ -40,6 +40,10 @@ _TEST_OF = {
 }
 STIFFNESS_GROUPS = {"ACL": ("aAC", "pAC"), "PCL": ("aPC", "pPC"), "sMCL": ("aMC", "cMC", "pMC"),
                     "medial_capsule": ("aCM", "pCM"), "LCL": ("LCL",), "posterior_capsule": ("mCAP", "lCAP")}
+# External rotation is left out of the default fit: the 12-bundle knee has no posterolateral corner
+# (popliteus tendon, popliteofibular ligament), the primary restraint to external rotation beyond
+# ~30 deg (Gollehon 1987), so fitting it would make other bundles stand in for missing tissue.
+DEFAULT_FIT_TESTS = ("anterior", "posterior", "varus", "valgus", "internal")
 FAILED_SOLVE_PENALTY = 10.0  # residual (in spreads) given to a target whose solve failed
 
 
@@ -58,8 +62,13 @@ class LaxityTarget:
     source: str
 
 
-def load_laxity_targets(path: str | Path | None = None) -> list[LaxityTarget]:
-    """Pooled cadaver laxity targets from a laxity-data CSV (the packaged copy by default)."""
+def load_laxity_targets(path: str | Path | None = None, tests=None) -> list[LaxityTarget]:
+    """Pooled cadaver laxity targets from a laxity-data CSV (the packaged copy by default),
+    optionally only those of the laxity ``tests`` named."""
+    if tests is not None:
+        unknown = [t for t in tests if t not in LAXITY_TESTS]
+        if unknown:
+            raise Knee3dError(f"unknown laxity test {unknown[0]!r}; valid tests: {', '.join(LAXITY_TESTS)}")
     path = Path(path) if path is not None else default_laxity_data_path()
     try:
         rows = list(csv.DictReader(path.open()))
@@ -71,7 +80,7 @@ def load_laxity_targets(path: str | Path | None = None) -> list[LaxityTarget]:
     out = []
     for i, r in enumerate(rows, start=2):
         test = _TEST_OF.get(r["test"])
-        if test is None:
+        if test is None or (tests is not None and test not in tests):
             continue
         try:
             ang = r["flexion_deg"]
@@ -194,26 +203,33 @@ def calibrate_ligaments(params: KneeParameters, targets, conditions: PassiveCond
                              f"{sol.message}; {failed_after} target solves fail at the fitted knee", fit_stiffness)
 
 
-def calibration_report(res: CalibrationResult, params_file: str, data_file: str) -> str:
-    """Markdown fit report: fitted values against the start, and every target."""
-    lines = [f"# Ligament calibration report", "",
+def calibration_report(res: CalibrationResult, params_file: str, data_file: str, all_targets=None,
+                       all_before=None, all_after=None) -> str:
+    """Markdown fit report: fitted values against the start, and every target (fitted or only
+    predicted) before and after."""
+    fitted_tests = sorted({t.test for t in res.targets})
+    if all_targets is None:
+        all_targets, all_before, all_after = res.targets, res.model_before, res.model_after
+    lines = ["# Ligament calibration report", "",
              f"- parameter file written: `{params_file}`",
-             f"- start: `{res.initial.source_file}`",
-             f"- laxity data: `{data_file}` ({len(res.targets)} pooled cadaver targets)",
+             f"- start: `{Path(res.initial.source_file).name}`",
+             f"- laxity data: `{data_file}`; fitted tests: {', '.join(fitted_tests)} ({len(res.targets)} pooled "
+             "cadaver targets); the others are predictions",
              f"- conditions: compressive preload {PassiveConditions().preload_N:g} N, gravity off, muscles inactive",
              f"- optimizer: scipy least_squares (trf), {res.evaluations} laxity-set evaluations, "
              f"{res.seconds:.1f} s; {res.message}",
              f"- solves that failed during the fit (penalized, counted): {res.failed_solves}",
-             f"- normalized RMS error (model - target)/spread: before {res.rms_normalized(res.model_before):.3f}, "
-             f"after {res.rms_normalized(res.model_after):.3f}", "",
+             f"- normalized RMS error (model - target)/spread over the fitted targets: before "
+             f"{res.rms_normalized(res.model_before):.3f}, after {res.rms_normalized(res.model_after):.3f}", "",
              "## Fitted parameters", "", "| parameter | start | fitted |", "|---|---:|---:|"]
     for n, a, b in zip(res.names, res.x0, res.x):
         lines.append(f"| {n} | {a:.4f} | {b:.4f} |")
-    lines += ["", "## Targets", "", "| test | flexion (deg) | load | target | spread | model before | model after |",
-              "|---|---:|---:|---:|---:|---:|---:|"]
-    for t, m0, m1 in zip(res.targets, res.model_before, res.model_after):
+    lines += ["", "## Targets", "",
+              "| test | flexion (deg) | load | target | spread | fitted? | model before | model after |",
+              "|---|---:|---:|---:|---:|---|---:|---:|"]
+    for t, m0, m1 in zip(all_targets, all_before, all_after):
         lines.append(f"| {t.test} | {t.flexion_deg:g} | {t.load:g} | {t.value:.2f} {t.unit} | {t.spread:.2f} | "
-                     f"{m0:.2f} | {m1:.2f} |")
+                     f"{'yes' if t.test in fitted_tests else 'no (prediction)'} | {m0:.2f} | {m1:.2f} |")
     return "\n".join(lines) + "\n"
 
 

@@ -88,26 +88,32 @@ def plot_passive(rows, path):
     return Path(path)
 
 
-def plot_calibration(res, path):
-    """Model laxity before and after calibration against every target."""
+def plot_calibration(res, path, targets=None, before=None, after=None):
+    """Model laxity before and after calibration against every target (fitted tests in black,
+    predicted-only tests in grey)."""
     plt = _pyplot()
     from ..experiments.passive import LAXITY_TESTS
+    if targets is None:
+        targets, before, after = res.targets, res.model_before, res.model_after
+    fitted = {t.test for t in res.targets}
     fig, axs = plt.subplots(2, 3, figsize=(14, 7.5))
     for ax, test in zip(axs.ravel(), LAXITY_TESTS):
-        idx = [i for i, t in enumerate(res.targets) if t.test == test]
+        idx = [i for i, t in enumerate(targets) if t.test == test]
         if not idx:
             ax.set_visible(False)
             continue
-        a = [res.targets[i].flexion_deg for i in idx]
-        ax.errorbar(a, [res.targets[i].value for i in idx], yerr=[res.targets[i].spread for i in idx], fmt="s",
-                    color="k", capsize=3, label="data")
-        ax.plot(a, res.model_before[idx], "o--", color="C1", label="start")
-        ax.plot(a, res.model_after[idx], "o-", color="C0", label="calibrated")
-        ax.set_title(f"{test} ({res.targets[idx[0]].load:g} {LAXITY_TESTS[test].load_unit})")
+        a = [targets[i].flexion_deg for i in idx]
+        colour = "k" if test in fitted else "0.55"
+        ax.errorbar(a, [targets[i].value for i in idx], yerr=[targets[i].spread for i in idx], fmt="s",
+                    color=colour, capsize=3, label="data (fitted)" if test in fitted else "data (not fitted)")
+        ax.plot(a, np.asarray(before)[idx], "o--", color="C1", label="start (Lenhart 2015)")
+        ax.plot(a, np.asarray(after)[idx], "o-", color="C0", label="calibrated")
+        ax.set_title(f"{test} ({targets[idx[0]].load:g} {LAXITY_TESTS[test].load_unit})"
+                     + ("" if test in fitted else ": prediction"))
         ax.set_xlabel("flexion (deg)")
         ax.set_ylabel(LAXITY_TESTS[test].displacement_unit)
         ax.grid(alpha=0.3)
-    axs[0, 0].legend(fontsize=8)
+        ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
