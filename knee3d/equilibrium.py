@@ -219,6 +219,96 @@ def _limit(dx, opts: SolverOptions):
     return dx / worst if worst > 1.0 else dx
 
 
+@dataclass
+class NewtonOutcome:
+    z: np.ndarray
+    r: np.ndarray
+    state: object
+    status: str
+    message: str
+    log: tuple
+    condition: float
+
+
+def newton_solve(fun, z0, scale, converged, limit, options: SolverOptions,
+                 recoverable=(ContactError,)) -> NewtonOutcome:
+    """Globalized Newton on ``fun(z) -> (r, J, state)``.
+
+    The step solves J dz = -r, is limited by ``limit(dz)``, and is accepted by a backtracking
+    Armijo line search on 0.5 |scale * r|^2; when the Newton step does not descend,
+    Levenberg-Marquardt steps with growing damping are tried. ``converged(r)`` decides
+    convergence; a converged point whose scaled Jacobian has a condition number above
+    ``options.max_condition`` is reported as "singular". Exceptions in ``recoverable`` raised at a
+    trial point shorten the step; raised at the start they end the solve ("contact_failed").
+    """
+    opts = options
+    z = np.array(z0, float)
+    n = z.size
+    log = []
+    status, message = "max_iterations", f"no convergence in {opts.max_iterations} iterations"
+    lam = 0.0
+    state = None
+    r = np.full(n, np.inf)
+    cond = np.inf
+    try:
+        r, Jr, state = fun(z)
+    except recoverable as exc:
+        return NewtonOutcome(z, r, None, "contact_failed", str(exc), (), cond)
+    for it in range(opts.max_iterations + 1):
+        rs = scale * r
+        merit = 0.5 * rs @ rs
+        if converged(r):
+            cond = np.linalg.cond(scale[:, None] * Jr)
+            if cond > opts.max_condition:
+                status, message = "singular", (f"residual meets tolerance but the Jacobian is singular "
+                                               f"(condition {cond:.2e}): the equilibrium is not unique")
+            else:
+                status, message = "converged", "converged"
+            break
+        if it == opts.max_iterations:
+            break
+        accepted = False
+        for kind in ("newton",) + ("lm",) * 6:
+            if kind == "newton":
+                try:
+                    dz = np.linalg.solve(Jr, -r)
+                except np.linalg.LinAlgError:
+                    continue
+                if not np.all(np.isfinite(dz)):
+                    continue
+            else:
+                A = scale[:, None] * Jr
+                lam = max(lam * 10.0, 1e-6 * (np.trace(A.T @ A) / n + 1e-12))
+                dz = np.linalg.solve(A.T @ A + lam * np.eye(n), -A.T @ rs)
+            dz = limit(dz)
+            slope = rs @ (scale * (Jr @ dz))
+            if slope >= 0:
+                continue
+            alpha = 1.0
+            while alpha >= opts.min_step:
+                zt = z + alpha * dz
+                try:
+                    rt, Jt, st = fun(zt)
+                except recoverable:
+                    alpha *= 0.5
+                    continue
+                rts = scale * rt
+                if 0.5 * rts @ rts <= merit + opts.armijo * alpha * slope:
+                    accepted = True
+                    break
+                alpha *= 0.5
+            if accepted:
+                z, r, Jr, state = zt, rt, Jt, st
+                log.append(IterationRecord(it + 1, float(np.linalg.norm(scale * r)), float(alpha), kind))
+                if kind == "newton":
+                    lam = 0.0
+                break
+        if not accepted:
+            status, message = "line_search_failed", "no step reduced the residual (line search and LM failed)"
+            break
+    return NewtonOutcome(z, r, state, status, message, tuple(log), float(cond))
+
+
 def solve_equilibrium(knee: PassiveKnee, flexion_rad: float, load: TibialLoad = TibialLoad(), x0=None,
                       gravity=None, options: SolverOptions = SolverOptions(), strict: bool = False
                       ) -> EquilibriumResult:
@@ -230,72 +320,9 @@ def solve_equilibrium(knee: PassiveKnee, flexion_rad: float, load: TibialLoad = 
     """
     opts = options
     x = knee.seated_guess(flexion_rad) if x0 is None else np.array(x0, float)
-    log = []
-    status, message = "max_iterations", f"no convergence in {opts.max_iterations} iterations"
-    lam = 0.0
-    state = None
-    r = np.full(5, np.inf)
-    cond = np.inf
-    it = 0
-    try:
-        r, Jr, state = knee.residual(x, flexion_rad, load, gravity)
-        for it in range(opts.max_iterations + 1):
-            rs = _S * r
-            merit = 0.5 * rs @ rs
-            if _converged(r, opts):
-                cond = np.linalg.cond(_S[:, None] * Jr)
-                if cond > opts.max_condition:
-                    status, message = "singular", (f"residual meets tolerance but the Jacobian is singular "
-                                                   f"(condition {cond:.2e}): the equilibrium is not unique")
-                else:
-                    status, message = "converged", "converged"
-                break
-            if it == opts.max_iterations:
-                break
-            # Newton step, then LM fall-back
-            accepted = False
-            for kind in ("newton", "lm", "lm", "lm", "lm", "lm", "lm"):
-                if kind == "newton":
-                    try:
-                        dx = np.linalg.solve(Jr, -r)
-                        if not np.all(np.isfinite(dx)):
-                            continue
-                    except np.linalg.LinAlgError:
-                        continue
-                else:
-                    A = (_S[:, None] * Jr)
-                    lam = max(lam * 10.0, 1e-6 * (np.trace(A.T @ A) / 5 + 1e-12))
-                    dx = np.linalg.solve(A.T @ A + lam * np.eye(5), -A.T @ rs)
-                dx = _limit(dx, opts)
-                slope = rs @ (_S * (Jr @ dx))
-                if slope >= 0:
-                    continue
-                alpha = 1.0
-                while alpha >= opts.min_step:
-                    xt = x + alpha * dx
-                    try:
-                        rt, Jt, st = knee.residual(xt, flexion_rad, load, gravity)
-                    except ContactError:
-                        alpha *= 0.5
-                        continue
-                    rts = _S * rt
-                    if 0.5 * rts @ rts <= merit + opts.armijo * alpha * slope:
-                        accepted = True
-                        break
-                    alpha *= 0.5
-                if accepted:
-                    x, r, Jr, state = xt, rt, Jt, st
-                    log.append(IterationRecord(it + 1, float(np.linalg.norm(_S * r)), float(alpha), kind))
-                    if kind == "newton":
-                        lam = 0.0
-                    break
-            if not accepted:
-                status, message = "line_search_failed", "no step reduced the residual (line search and LM failed)"
-                break
-    except ContactError as exc:
-        status, message = "contact_failed", str(exc)
-    if status == "max_iterations" and it < opts.max_iterations:
-        status = "max_iterations"
+    out = newton_solve(lambda y: knee.residual(y, flexion_rad, load, gravity), x, _S,
+                       lambda r: _converged(r, opts), lambda dx: _limit(dx, opts), opts)
+    x, r, state, status, message = out.z, out.r, out.state, out.status, out.message
     if state is not None:
         state = knee.evaluate(state.q, load, gravity, derivatives=False, details=True)
     f_res = float(np.abs(r[TRANSLATIONS]).max())
@@ -303,10 +330,10 @@ def solve_equilibrium(knee: PassiveKnee, flexion_rad: float, load: TibialLoad = 
     result = EquilibriumResult(
         flexion_rad=float(flexion_rad), q=knee.q_from_free(x, flexion_rad), converged=status == "converged",
         status=status, message=message if status == "converged" else
-        f"{message}; stopped after {len(log)} iterations at max force residual {f_res:.3e} N, "
+        f"{message}; stopped after {len(out.log)} iterations at max force residual {f_res:.3e} N, "
         f"max moment residual {m_res:.3e} N m",
-        iterations=len(log), residual=r.copy(), residual_norm=float(np.linalg.norm(_S * r)),
-        force_residual_N=f_res, moment_residual_Nm=m_res, jacobian_condition=float(cond), log=tuple(log),
+        iterations=len(out.log), residual=r.copy(), residual_norm=float(np.linalg.norm(_S * r)),
+        force_residual_N=f_res, moment_residual_Nm=m_res, jacobian_condition=out.condition, log=out.log,
         state=state, load=load)
     if strict and not result.converged:
         raise EquilibriumNotConverged(f"equilibrium at {np.degrees(flexion_rad):.2f} deg flexion: {result.message}",
