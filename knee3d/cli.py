@@ -150,6 +150,57 @@ def cmd_calibrate(args) -> int:
     return 0 if res.success else EXIT_NOT_CONVERGED
 
 
+def _isometric_knee(args):
+    from .isometric import IsometricKnee
+    from .muscle_parameters import load_muscle_set
+    from .parameters import load_parameters
+    from .patellofemoral import load_patellofemoral
+    return IsometricKnee(load_parameters(args.params), load_muscle_set(args.muscles),
+                         load_patellofemoral(args.patellofemoral), pad_distance_m=args.pad_distance)
+
+
+def _run_sweep(knee, task_name, angles, cocontraction=0.0):
+    from .experiments.isometric import isometric_sweep
+    from .isometric import IsometricTask
+    from .outputs.tables import isometric_columns
+    task = IsometricTask(task_name, cocontraction)
+    bar, cb = _progress(len(angles), f"{task_name} sweep")
+    sweep = isometric_sweep(knee, task, angles, progress=cb)
+    if bar is not None:
+        bar.close()
+    return [isometric_columns(knee, r) for r in sweep.results]
+
+
+def cmd_sweep(args) -> int:
+    from .experiments.passive import check_flexion_angles
+    from .outputs.tables import write_csv
+    angles = check_flexion_angles(parse_angles(args.angles))
+    knee = _isometric_knee(args)
+    rows = _run_sweep(knee, args.task, angles, args.cocontraction)
+    path = write_csv(rows, Path(args.out) / f"{args.task}.csv")
+    return _summary([r["converged"] for r in rows], angles, [path])
+
+
+def cmd_reproduce(args) -> int:
+    from .experiments.isometric import load_torque_targets
+    from .experiments.passive import check_flexion_angles
+    from .outputs.plots import plot_sweep_forces, plot_torque
+    from .outputs.tables import write_csv
+    angles = check_flexion_angles(parse_angles(args.angles))
+    targets = load_torque_targets(args.targets)
+    knee = _isometric_knee(args)
+    out = Path(args.out)
+    tables, paths, conv = {}, [], []
+    for task in ("extension", "flexion"):
+        rows = _run_sweep(knee, task, angles)
+        tables[task] = rows
+        paths.append(write_csv(rows, out / f"{task}.csv"))
+        conv += [r["converged"] for r in rows]
+    paths.append(plot_torque(tables, targets, out / "torque-angle.png"))
+    paths.append(plot_sweep_forces(tables, out / "forces.png"))
+    return _summary(conv, np.concatenate([angles, angles]), paths)
+
+
 def _summary(converged, angles, paths) -> int:
     n_ok = int(np.sum(converged))
     for p in paths:
@@ -186,6 +237,27 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--data", default=None, help="laxity data CSV for the plot (default: the packaged copy)")
     common(sp)
     sp.set_defaults(func=cmd_laxity)
+
+    def isometric_common(sp):
+        sp.add_argument("--params", default=None, help="knee parameter TOML file (default: the packaged knee)")
+        sp.add_argument("--muscles", default=None, help="muscle TOML file (default: the packaged muscles)")
+        sp.add_argument("--patellofemoral", default=None, help="patellofemoral TOML file (default: packaged)")
+        sp.add_argument("--pad-distance", type=float, default=0.35, help="pad distance below the knee, m (default 0.35)")
+
+    sp = sub.add_parser("sweep", help="maximum isometric extension or flexion over flexion angles")
+    sp.add_argument("--task", required=True, choices=["extension", "flexion"])
+    sp.add_argument("--angles", default="0:90:5", help="angles in deg (default 0:90:5)")
+    sp.add_argument("--out", required=True, help="output folder (<task>.csv)")
+    sp.add_argument("--cocontraction", type=float, default=0.0, help="antagonist activation (default 0)")
+    isometric_common(sp)
+    sp.set_defaults(func=cmd_sweep)
+
+    sp = sub.add_parser("reproduce", help="the main job: both isometric sweeps, tables and figures")
+    sp.add_argument("--out", default="results", help="output folder (default results)")
+    sp.add_argument("--angles", default="0:90:5", help="angles in deg (default 0:90:5)")
+    sp.add_argument("--targets", default=None, help="torque targets CSV (default: the packaged human data)")
+    isometric_common(sp)
+    sp.set_defaults(func=cmd_reproduce)
 
     sp = sub.add_parser("calibrate-ligaments", help="fit ligament reference strains to laxity data")
     sp.add_argument("--params", default=None, help="starting parameter file (default: the packaged uncalibrated base)")

@@ -62,13 +62,30 @@ class LigamentSet:
     """The 12 bundles of a knee, built once from its parameters."""
 
     def __init__(self, params: KneeParameters):
-        self.names = params.ligament_names
-        self.stiffness = np.array([l.stiffness for l in params.ligaments])
-        self.reference_strain = np.array([l.reference_strain for l in params.ligaments])
-        self.femur_points = np.array([l.femur_point_m for l in params.ligaments])
-        self.tibia_points_body = np.array([l.tibia_point_m for l in params.ligaments])
-        self.transition_strain = params.ligament_law.transition_strain
-        self.reference_length = np.linalg.norm(self.tibia_points_body - self.femur_points, axis=1)
+        self._setup(params.ligament_names, [l.stiffness for l in params.ligaments],
+                    [l.reference_strain for l in params.ligaments], [l.femur_point_m for l in params.ligaments],
+                    [l.tibia_point_m for l in params.ligaments], params.ligament_law.transition_strain)
+
+    @classmethod
+    def from_bundles(cls, names, stiffness, reference_strain, femur_points, moving_points, transition_strain,
+                     reference_length=None):
+        """Bundles from the femur to any moving body (e.g. the patellofemoral ligaments); the
+        reference length defaults to the distance of the points with the body frame at F."""
+        self = cls.__new__(cls)
+        self._setup(tuple(names), stiffness, reference_strain, femur_points, moving_points, transition_strain,
+                    reference_length)
+        return self
+
+    def _setup(self, names, stiffness, reference_strain, femur_points, moving_points, transition_strain,
+               reference_length=None):
+        self.names = tuple(names)
+        self.stiffness = np.array(stiffness, float)
+        self.reference_strain = np.array(reference_strain, float)
+        self.femur_points = np.array(femur_points, float).reshape(-1, 3)
+        self.tibia_points_body = np.array(moving_points, float).reshape(-1, 3)
+        self.transition_strain = float(transition_strain)
+        self.reference_length = (np.linalg.norm(self.tibia_points_body - self.femur_points, axis=1)
+                                 if reference_length is None else np.asarray(reference_length, float))
         self.slack_length = self.reference_length / (1.0 + self.reference_strain)
 
     def evaluate(self, tibia: BodyState, derivatives: bool = True) -> LigamentState:

@@ -16,6 +16,8 @@ d2L/dq2 are computed analytically; nothing here uses finite differences.
   vertices (Cauchy-Schwarz makes the minimizer an equally spaced inscribed polygon of the
   geodesic; error O(1/N^2)). L is the exact value of a smooth minimization, so by the envelope
   theorem dL/dp = unit tangents, and d2L/dp2 = F_pp - F_py F_yy^-1 F_yp (exact for that L).
+  Solved for all wrapped ellipsoid segments at once by batched Newton from the warm start plus a
+  first-order predictor, with a damped-Newton fallback (docs/muscles.md, section 2).
 
 The Hill model is :func:`solve_isometric` (Zajac 1989; Thelen 2003 curves; linear tendon).
 """
@@ -97,23 +99,25 @@ def _body_kinematics(body, local: np.ndarray, second_order: bool):
 
 
 def _relative_coordinates(x, dx, d2x, body, R0, c0):
-    """Coordinates u = R0^T (R_W^T (x - t_W) - c0) of world points in a frame fixed to body W.
+    """Coordinates u = R0^T (R_W^T (x - t_W) - c0) of world points in frames fixed to body W.
 
+    Batched over m points: x (m, 3), dx (m, 3, n), d2x (m, 3, n, n) or None; each point has its own
+    wrap frame R0 (m, 3, 3), c0 (m, 3) on the common body W (None: the femur = world).
     du_k = R0^T R_W^T (dx_k - P_k), P_k = v_k + omega_k x x (velocity of W's point at x);
     d2u_kj = R0^T R_W^T (-omega_j x (dx_k - P_k) + d2x_kj - dv_k/dq_j - domega_k/dq_j x x
     - omega_k x dx_j).
     """
     if body is None:
-        u = (x - c0) @ R0
-        du = np.einsum("ab,mak->mbk", R0, dx)
-        d2u = None if d2x is None else np.einsum("ab,makj->mbkj", R0, d2x)
+        u = np.einsum("ma,mab->mb", x - c0, R0)
+        du = np.einsum("mab,mak->mbk", R0, dx)
+        d2u = None if d2x is None else np.einsum("mab,makj->mbkj", R0, d2x)
         return u, du, d2u
     RW, tW, J = body.rotation, body.translation, body.jacobian
     M = RW @ R0
-    u = (x - tW) @ RW @ R0 - c0 @ R0
+    u = np.einsum("ma,mab->mb", x - tW, M) - np.einsum("ma,mab->mb", c0, R0)
     P = point_jacobians(x, J)
     a = dx - P
-    du = np.einsum("ab,mak->mbk", M, a)
+    du = np.einsum("mab,mak->mbk", M, a)
     if d2x is None:
         return u, du, None
     w = J[3:]
@@ -121,7 +125,7 @@ def _relative_coordinates(x, dx, d2x, body, R0, c0):
     inner = (-np.cross(w[None, :, None, :], a[:, :, :, None], axis=1) + d2x
              - dJ[:3][None] - np.cross(dJ[3:][None], x[:, :, None, None], axis=1)
              - np.cross(w[None, :, :, None], dx[:, :, None, :], axis=1))
-    d2u = np.einsum("ab,makj->mbkj", M, inner)
+    d2u = np.einsum("mab,makj->mbkj", M, inner)
     return u, du, d2u
 
 
@@ -218,18 +222,106 @@ def _segment_hits_ellipsoid(p1, p2, dims) -> bool:
     return 0.0 < t < 1.0
 
 
-def ellipsoid_wrap(p1, p2, dims, n_chords: int = 32, tol: float = 1e-13, max_iter: int = 100,
-                   _debug_model: bool = False, _warm=None):
-    """Shortest equal-chord path from p1 to p2 (local frame) around an ellipsoid x^2/a^2+... = 1.
+def _ellipsoid_chart(th, D):
+    """Surface points y = D S(u, v) and their chart derivatives, for th (K, N+1, 2) = (u, v).
 
-    Returns (l, grad (6,), hess (6,6), active, vertices (n+1,3) or None). See the module docstring
-    for the length function and its exact derivatives.
+    S is the unit sphere in spherical coordinates (pole along the chart's third axis); D (K, 3, 3)
+    scales by the semi-axes and permutes the pole onto the wrap-plane normal. Returns y, y_u, y_v,
+    y_uu, y_uv, y_vv, each (K, N+1, 3).
     """
-    dims = np.asarray(dims, float)
-    if not _segment_hits_ellipsoid(p1, p2, dims):
-        return (*_straight(p1, p2), False, None)
-    N = n_chords
-    # initial guess: the great-circle wrap in the sphere image s = x / dims
+    u, v = th[..., 0], th[..., 1]
+    cu, su, cv, sv = np.cos(u), np.sin(u), np.cos(v), np.sin(v)
+    z = np.zeros_like(u)
+    S = np.stack([cu * cv, su * cv, sv], -1)
+    Su = np.stack([-su * cv, cu * cv, z], -1)
+    Sv = np.stack([-cu * sv, -su * sv, cv], -1)
+    Suu = np.stack([-cu * cv, -su * cv, z], -1)
+    Suv = np.stack([su * sv, -cu * sv, z], -1)
+    Svv = np.stack([-cu * cv, -su * cv, -sv], -1)
+    Dt = np.swapaxes(D, 1, 2)[:, None]  # (K, 1, 3, 3)
+    return [(A[..., None, :] @ Dt)[..., 0, :] for A in (S, Su, Sv, Suu, Suv, Svv)]
+
+
+def _ellipsoid_model(th, p1, p2, D, W, N, need_hess=True):
+    """F(th) = |p1 - y_0| + sqrt(N sum |y_{k+1} - y_k|^2) + |y_N - p2| (+ end-segment guard) for a
+    batch of K problems (th (K, N+1, 2); p1, p2, W = dims^-2 (K, 3); D (K, 3, 3)).
+
+    Returns a dict: F (K,), g = dF/dth (K, 2(N+1)), and with ``need_hess`` the Hessian H (K, n, n)
+    assembled from its block-tridiagonal + rank-one structure:
+    H = J^T [(N/G) (Lap x I3) - N^2/(4 G^3) gS gS^T + end blocks] J + (F_y . y_ab) curvature blocks,
+    with J = blockdiag(dy_k/dth_k) and gS = dS/dy = 2 Lap y.
+    """
+    K, N1 = th.shape[0], th.shape[1]
+    y, yu, yv, yuu, yuv, yvv = _ellipsoid_chart(th, D)
+    d1, d2 = p1 - y[:, 0], p2 - y[:, -1]
+    l1, l2 = np.sqrt(np.sum(d1 * d1, 1)), np.sqrt(np.sum(d2 * d2, 1))
+    dy = np.diff(y, axis=1)
+    G = np.sqrt(N * np.sum(dy * dy, (1, 2)))
+    F = l1 + G + l2
+    lapy = np.zeros_like(y)
+    lapy[:, :-1] -= dy
+    lapy[:, 1:] += dy
+    gS = 2.0 * lapy
+    FY = (N / (2.0 * G))[:, None, None] * gS
+    e1, e2 = d1 / l1[:, None], d2 / l2[:, None]
+    FY[:, 0] -= e1
+    FY[:, -1] -= e2
+    # guard (zero at the wrapped solution): the end segments must not enter the body,
+    # c = (p - y).W y >= 0 with W = diag(dims^-2); penalty kappa max(0, -c)^3 (C2)
+    pen = []
+    for j, p in ((0, p1), (N1 - 1, p2)):
+        c = np.sum((p - y[:, j]) * (W * y[:, j]), 1)
+        mneg = np.maximum(-c, 0.0)
+        if np.any(mneg > 0.0):
+            dm = -(W * p - 2.0 * W * y[:, j])
+            F = F + PENALTY * mneg ** 3
+            FY[:, j] += (3.0 * PENALTY * mneg ** 2)[:, None] * dm
+            pen.append((j, mneg, dm))
+    Jy = np.stack([yu, yv], -1)  # (K, N+1, 3, 2)
+    g = np.einsum("kna,knab->knb", FY, Jy).reshape(K, 2 * N1)
+    # round-off level of g: F_y carries (N/G) Lap y, a difference of O(|y|) terms, times dy/dth
+    gfloor = 64.0 * np.finfo(float).eps * (N / G) * np.max(np.abs(y), (1, 2)) * np.max(np.abs(D), (1, 2))
+    out = dict(F=F, g=g, y=y, Jy=Jy, d1=d1, d2=d2, l1=l1, l2=l2, e1=e1, e2=e2, pen=bool(pen),
+               gfloor=gfloor)
+    if not need_hess:
+        return out
+    eye3 = np.eye(3)
+    P1m = (eye3 - e1[:, :, None] * e1[:, None, :]) / l1[:, None, None]
+    P2m = (eye3 - e2[:, :, None] * e2[:, None, :]) / l2[:, None, None]
+    a = (N / G)[:, None, None, None]
+    JtJ = np.einsum("knai,knaj->knij", Jy, Jy)
+    lapd = np.full(N1, 2.0)
+    lapd[0] = lapd[-1] = 1.0
+    diag = a * lapd[None, :, None, None] * JtJ
+    fyy = np.einsum("kna,kna->kn", FY, yuu)
+    fyv = np.einsum("kna,kna->kn", FY, yuv)
+    fvv = np.einsum("kna,kna->kn", FY, yvv)
+    diag[..., 0, 0] += fyy
+    diag[..., 0, 1] += fyv
+    diag[..., 1, 0] += fyv
+    diag[..., 1, 1] += fvv
+    diag[:, 0] += np.swapaxes(Jy[:, 0], 1, 2) @ P1m @ Jy[:, 0]
+    diag[:, -1] += np.swapaxes(Jy[:, -1], 1, 2) @ P2m @ Jy[:, -1]
+    for j, mneg, dm in pen:
+        Mp = PENALTY * (6.0 * mneg[:, None, None] * dm[:, :, None] * dm[:, None, :]
+                        + 6.0 * (mneg ** 2)[:, None, None] * (W[:, :, None] * eye3))
+        diag[:, j] += np.swapaxes(Jy[:, j], 1, 2) @ Mp @ Jy[:, j]
+    off = -a * np.einsum("knai,knaj->knij", Jy[:, :-1], Jy[:, 1:])
+    H = np.zeros((K, N1, 2, N1, 2))
+    Hv = H.transpose(0, 1, 3, 2, 4)  # (K, N+1, N+1, 2, 2) view
+    i = np.arange(N1)
+    Hv[:, i, i] = diag
+    Hv[:, i[:-1], i[1:]] = off
+    Hv[:, i[1:], i[:-1]] = np.swapaxes(off, 2, 3)
+    H = H.reshape(K, 2 * N1, 2 * N1)
+    v = np.einsum("kna,knai->kni", gS, Jy).reshape(K, 2 * N1)
+    H -= (N * N / (4.0 * G ** 3))[:, None, None] * v[:, :, None] * v[:, None, :]
+    out.update(H=H, P1m=P1m, P2m=P2m)
+    return out
+
+
+def _ellipsoid_cold_start(p1, p2, dims, N):
+    """Great-circle wrap in the sphere image s = x / dims: chart pole axis k and th (N+1, 2)."""
     P1, P2 = p1 / dims, p2 / dims
     n = np.cross(P1, P2)
     n /= np.linalg.norm(n)
@@ -240,91 +332,81 @@ def ellipsoid_wrap(p1, p2, dims, n_chords: int = 32, tol: float = 1e-13, max_ite
     gam = np.linspace(b1, ang2 - b2, N + 1)
     s0 = np.cos(gam)[:, None] * e1 + np.sin(gam)[:, None] * e2
     k = int(np.argmax(np.abs(n)))  # the chart's pole axis: normal to the wrap plane
-    if _warm is not None and _warm[0] == k and len(_warm[1]) == 2 * (N + 1):
-        u, v = _warm[1][0::2], _warm[1][1::2]  # previous solution, same chart
-    else:
-        Sp = s0[:, [(k + 1) % 3, (k + 2) % 3, k]]
-        u = np.unwrap(np.arctan2(Sp[:, 1], Sp[:, 0]))
-        v = np.arcsin(np.clip(Sp[:, 2], -1, 1))
-    perm = [(k + 1) % 3, (k + 2) % 3, k]
+    Sp = s0[:, [(k + 1) % 3, (k + 2) % 3, k]]
+    u = np.unwrap(np.arctan2(Sp[:, 1], Sp[:, 0]))
+    v = np.arcsin(np.clip(Sp[:, 2], -1, 1))
+    return k, np.stack([u, v], 1)
+
+
+def _chart_matrix(k, dims):
     D = np.zeros((3, 3))
-    for col, ax in enumerate(perm):
+    for col, ax in enumerate(((k + 1) % 3, (k + 2) % 3, k)):
         D[ax, col] = dims[ax]  # y = D S(u, v)
+    return D
 
-    def chart(u, v):
-        cu, su, cv, sv = np.cos(u), np.sin(u), np.cos(v), np.sin(v)
-        S = np.stack([cu * cv, su * cv, sv], 1)
-        Su = np.stack([-su * cv, cu * cv, 0 * u], 1)
-        Sv = np.stack([-cu * sv, -su * sv, cv], 1)
-        Suu = np.stack([-cu * cv, -su * cv, 0 * u], 1)
-        Suv = np.stack([su * sv, -cu * sv, 0 * u], 1)
-        Svv = np.stack([-cu * cv, -su * cv, -sv], 1)
-        return [A @ D.T for A in (S, Su, Sv, Suu, Suv, Svv)]
 
-    W = 1.0 / dims ** 2
-    lap = np.zeros((N + 1, N + 1))
-    for i in range(N):
-        lap[i, i] += 1
-        lap[i + 1, i + 1] += 1
-        lap[i, i + 1] -= 1
-        lap[i + 1, i] -= 1
+def _ellipsoid_newton(th, p1, p2, D, W, N, max_iter=12, step_tol=2e-8, g_accept=1e-8):
+    """Pure Newton on dF/dth = 0 for a batch (all unconverged problems step together).
 
-    def model(u, v, need_hess=True):
-        y, yu, yv, yuu, yuv, yvv = chart(u, v)
-        d1, d2 = p1 - y[0], p2 - y[-1]
-        l1, l2 = np.linalg.norm(d1), np.linalg.norm(d2)
-        dy = np.diff(y, axis=0)
-        S = np.sum(dy * dy)
-        G = np.sqrt(N * S)
-        F = l1 + G + l2
-        gS = 2 * (lap @ y)  # dS/dy (N+1, 3)
-        FY = N / (2 * G) * gS
-        FY[0] -= d1 / l1
-        FY[-1] -= d2 / l2
-        # guard (zero at the wrapped solution): the end segments must not enter the body,
-        # c = (p - y).W y >= 0 with W = diag(dims^-2); penalty kappa max(0, -c)^3 (C2)
-        pen = []
-        for j, p in ((0, p1), (N, p2)):
-            c = (p - y[j]) @ (W * y[j])
-            if c < 0.0:
-                dm = -(W * p - 2 * W * y[j])
-                F += PENALTY * (-c) ** 3
-                FY[j] += 3 * PENALTY * c * c * dm
-                pen.append((j, -c, dm))
-        Jy = np.stack([yu, yv], 2)  # (N+1, 3, 2)
-        g = np.einsum("ka,kab->kb", FY, Jy).ravel()
-        if not need_hess:
-            return F, g, None, None
-        m = 3 * (N + 1)
-        FYY = (N / G) * np.kron(lap, np.eye(3)) - (N * N / (4 * G ** 3)) * np.outer(gS.ravel(), gS.ravel())
-        P1m = (np.eye(3) - np.outer(d1, d1) / l1 ** 2) / l1
-        P2m = (np.eye(3) - np.outer(d2, d2) / l2 ** 2) / l2
-        FYY[:3, :3] += P1m
-        FYY[m - 3:, m - 3:] += P2m
-        for j, mm, dm in pen:
-            FYY[3 * j:3 * j + 3, 3 * j:3 * j + 3] += PENALTY * (6 * mm * np.outer(dm, dm) + 6 * mm * mm * np.diag(W))
-        Jbig = np.zeros((m, 2 * (N + 1)))
-        for i in range(N + 1):
-            Jbig[3 * i:3 * i + 3, 2 * i:2 * i + 2] = Jy[i]
-        Hth = Jbig.T @ FYY @ Jbig
-        curv = np.stack([np.einsum("ka,ka->k", FY, yuu), np.einsum("ka,ka->k", FY, yuv),
-                         np.einsum("ka,ka->k", FY, yvv)], 1)
-        for i in range(N + 1):
-            Hth[2 * i:2 * i + 2, 2 * i:2 * i + 2] += [[curv[i, 0], curv[i, 1]], [curv[i, 1], curv[i, 2]]]
-        extra = (y, d1, d2, l1, l2, Jbig, P1m, P2m)
-        return F, g, Hth, extra
+    Returns (th, model at th (no Hessian), last Hessian, ok (K,)). A problem fails (ok False) if its
+    Hessian is not positive definite, a step exceeds 0.3 rad or F increases. Converged: the last
+    Newton step is below ``step_tol`` (rad) in every vertex coordinate (that step is applied; by
+    quadratic convergence the remaining error is ~ C step_tol^2, C ~ 1e2 here), or |dF/dth| is at
+    its round-off floor. Near the straight/wrapped transition H is nearly singular (eigenvalues
+    ~1e-8) and the steps stagnate at round-off noise: after ``max_iter`` a problem with a positive
+    definite H and max |dF/dth| < ``g_accept`` is accepted (the old solver accepted 1e-7).
+    """
+    K = th.shape[0]
+    ok = np.ones(K, bool)
+    done = np.zeros(K, bool)
+    F_prev = np.full(K, np.inf)
+    gmax = np.full(K, np.inf)
+    H = None
+    for it in range(max_iter):
+        m = _ellipsoid_model(th, p1, p2, D, W, N)
+        F, g, Hn = m["F"], m["g"], m["H"]
+        act = ok & ~done
+        H = Hn if H is None else np.where(act[:, None, None], Hn, H)
+        ok &= ~act | (F <= F_prev + 1e-11 * np.abs(F))  # (allowance: round-off, flat directions)
+        F_prev = np.where(act, F, F_prev)
+        gmax = np.where(act, np.max(np.abs(g), 1), gmax)
+        Hs = H.copy()
+        try:
+            np.linalg.cholesky(Hs)
+        except np.linalg.LinAlgError:
+            for i in range(K):
+                try:
+                    np.linalg.cholesky(Hs[i])
+                except np.linalg.LinAlgError:
+                    ok[i] = False
+                    Hs[i] = np.eye(H.shape[1])
+        step = -np.linalg.solve(Hs, g[..., None])[..., 0]
+        smax = np.max(np.abs(step), 1)
+        act = ok & ~done
+        ok &= ~act | (smax <= 0.3)
+        act &= ok
+        step[~act] = 0.0
+        th = th + step.reshape(th.shape)
+        done |= act & ((smax < step_tol) | (np.max(np.abs(g), 1) < m["gfloor"]))
+        if np.all(done | ~ok):
+            break
+    ok &= done | (gmax < g_accept)
+    return th, _ellipsoid_model(th, p1, p2, D, W, N, need_hess=False), H, ok
 
-    th = np.stack([u, v], 1).ravel()
-    if _debug_model:
-        return model, th
-    # Levenberg-Marquardt-damped Newton (trust-region like): a step is taken only if it lowers F
-    # as predicted by the quadratic model; this keeps the vertices in the basin of the wrapped
-    # path (far from it, long chords could cut through the body).
-    F, g, Hth, extra = model(th[0::2], th[1::2])
+
+def _ellipsoid_damped(th, p1, p2, D, W, N, max_iter=100, tol=1e-13):
+    """Levenberg-Marquardt-damped Newton with a ratio test for one problem (batch of 1), for cold
+    starts: a step is taken only if it lowers F as predicted by the quadratic model, which keeps
+    the vertices in the basin of the wrapped path (far from it, long chords could cut through the
+    body). Returns the last iterate (finished by :func:`_ellipsoid_newton`)."""
+    model = lambda t, h=True: _ellipsoid_model(t[None].reshape(1, -1, 2), p1, p2, D, W, N, h)
+    x = th.ravel().copy()
+    m = model(x)
+    F, g, Hth = m["F"][0], m["g"][0], m["H"][0]
     lam = np.linalg.eigvalsh(Hth)
     mu = max(0.0, -1.1 * lam[0]) + 1e-6 * lam[-1]
-    eye = np.eye(len(th))
-    for it in range(max_iter):
+    eye = np.eye(len(x))
+    for _ in range(max_iter):
         if np.max(np.abs(g)) < tol:
             break
         step = -np.linalg.solve(Hth + mu * eye, g)
@@ -332,20 +414,14 @@ def ellipsoid_wrap(p1, p2, dims, n_chords: int = 32, tol: float = 1e-13, max_ite
             step *= 0.2 / np.max(np.abs(step))
         pred = g @ step + 0.5 * step @ Hth @ step
         if -pred < 1e-13 * F and lam[0] > 0.0:
-            # close to the minimum the ratio test is round-off: finish with pure Newton steps
-            for _ in range(8):
-                step = -np.linalg.solve(Hth, g)
-                th = th + step
-                F, g, Hth, extra = model(th[0::2], th[1::2])
-                if np.max(np.abs(step)) < 1e-13:
-                    break
-            break
-        th_new = th + step
-        F_new, _, _, _ = model(th_new[0::2], th_new[1::2], need_hess=False)
+            break  # close to the minimum the ratio test is round-off: finish with pure Newton
+        x_new = x + step
+        F_new = model(x_new, False)["F"][0]
         ratio = (F_new - F) / pred if pred < 0 else -1.0
         if ratio > 0.1:
-            th = th_new
-            F, g, Hth, extra = model(th[0::2], th[1::2])
+            x = x_new
+            m = model(x)
+            F, g, Hth = m["F"][0], m["g"][0], m["H"][0]
             mu = mu * 0.2 if ratio > 0.5 else mu
             lam = np.linalg.eigvalsh(Hth)
             mu = max(mu, -1.1 * lam[0], 0.0)
@@ -353,22 +429,95 @@ def ellipsoid_wrap(p1, p2, dims, n_chords: int = 32, tol: float = 1e-13, max_ite
             if np.max(np.abs(step)) < 1e-15:
                 break
             mu = max(10.0 * mu, 1e-8 * np.abs(np.diag(Hth)).max())
-    if not np.max(np.abs(g)) < 1e-7 or np.linalg.eigvalsh(Hth)[0] <= 0.0:
-        raise MuscleSolveError(f"ellipsoid wrap did not converge (|grad| = {np.max(np.abs(g)):.3g})")
-    y, d1, d2, l1, l2, Jbig, P1m, P2m = extra
-    e1v, e2v = d1 / l1, d2 / l2
-    grad = np.concatenate([e1v, e2v])
-    # L_pp = F_pp - F_p,th F_th,th^-1 F_th,p
-    Fpp = np.zeros((6, 6))
-    Fpp[:3, :3] = P1m
-    Fpp[3:, 3:] = P2m
-    Fpth = np.zeros((6, Jbig.shape[1]))
-    Fpth[:3] = -P1m @ Jbig[:3]
-    Fpth[3:] = -P2m @ Jbig[-3:]
-    hess = Fpp - Fpth @ np.linalg.solve(Hth, Fpth.T)
-    if _warm is not None:
-        _warm[:] = [k, th.copy()]
-    return F, grad, hess, True, y
+    return x.reshape(th.shape)
+
+
+def _ellipsoid_solve(P1, P2, dims, N, warms):
+    """Equal-chord wrap paths of K wrapped segments (P1, P2 (K, 3) in the ellipsoid frames, dims
+    (K, 3)), batched. ``warms``: per problem a dict (scratch; updated) holding the previous
+    solution: chart axis k, vertices th, end points p and sensitivity dth/dp (for a first-order
+    predictor). Returns (L (K,), grad (K, 6), hess (K, 6, 6), vertices (K, N+1, 3)).
+
+    Path: batched Newton from the predicted warm start; any problem that fails restarts with the
+    damped solver from its previous solution (without the predictor), then from the cold
+    (great-circle) start; then MuscleSolveError.
+    """
+    K = len(P1)
+    W = 1.0 / dims ** 2
+    pcat = np.concatenate([P1, P2], 1)
+    ks, th0 = np.zeros(K, int), np.zeros((K, N + 1, 2))
+    cold = np.zeros(K, bool)
+    raw = [None] * K
+    for i, w in enumerate(warms):
+        if w.get("th") is not None and w["th"].shape == (N + 1, 2):
+            ks[i], raw[i] = w["k"], w["th"]
+            pred = (w["S"] @ (pcat[i] - w["p"])).reshape(N + 1, 2)
+            th0[i] = w["th"] + (pred if np.max(np.abs(pred)) < 0.3 else 0.0)
+        else:
+            ks[i], th0[i] = _ellipsoid_cold_start(P1[i], P2[i], dims[i], N)
+            cold[i] = True
+    D = np.array([_chart_matrix(k, d) for k, d in zip(ks, dims)])
+    for i in np.flatnonzero(cold):  # cold starts need the damped solver first
+        th0[i] = _ellipsoid_damped(th0[i], P1[i:i + 1], P2[i:i + 1], D[i:i + 1], W[i:i + 1], N)
+    th, m, H, ok = _ellipsoid_newton(th0, P1, P2, D, W, N)
+    for i in np.flatnonzero(~ok):
+        sl = slice(i, i + 1)
+        starts = [] if cold[i] else [("warm", raw[i])]
+        starts.append(("cold", None))
+        for kind, start in starts:
+            if kind == "cold":
+                ks[i], start = _ellipsoid_cold_start(P1[i], P2[i], dims[i], N)
+                D[i] = _chart_matrix(ks[i], dims[i])
+            t = _ellipsoid_damped(start, P1[sl], P2[sl], D[sl], W[sl], N)
+            ti, mi, Hi, oki = _ellipsoid_newton(t[None], P1[sl], P2[sl], D[sl], W[sl], N, max_iter=30)
+            if oki[0]:
+                break
+            # nearly singular H (near the straight/wrapped transition): accept the damped solver's
+            # point as the old solver did, if |dF/dth| < 1e-7 and H is positive definite there
+            md = _ellipsoid_model(t[None], P1[sl], P2[sl], D[sl], W[sl], N)
+            if np.max(np.abs(md["g"])) < 1e-7 and np.linalg.eigvalsh(md["H"][0])[0] > 0.0:
+                ti, Hi = t[None], md["H"]
+                mi = _ellipsoid_model(ti, P1[sl], P2[sl], D[sl], W[sl], N, need_hess=False)
+                break
+        else:
+            raise MuscleSolveError(f"ellipsoid wrap did not converge (|grad| = {np.max(np.abs(mi['g'])):.3g})")
+        th[i] = ti[0]
+        H[i] = Hi[0]
+        for key in ("F", "g", "y", "Jy", "d1", "d2", "l1", "l2", "e1", "e2"):
+            m[key][i] = mi[key][0]
+    # derivatives of L(p) = F(th*(p), p): envelope theorem and implicit function theorem
+    grad = np.concatenate([m["e1"], m["e2"]], 1)
+    eye3 = np.eye(3)
+    e1, e2, l1, l2 = m["e1"], m["e2"], m["l1"], m["l2"]
+    P1m = (eye3 - e1[:, :, None] * e1[:, None, :]) / l1[:, None, None]
+    P2m = (eye3 - e2[:, :, None] * e2[:, None, :]) / l2[:, None, None]
+    n = 2 * (N + 1)
+    Fpth = np.zeros((K, 6, n))  # d2F/dp dth (only the end vertices couple to p)
+    Fpth[:, :3, :2] = -P1m @ m["Jy"][:, 0]
+    Fpth[:, 3:, n - 2:] = -P2m @ m["Jy"][:, -1]
+    X = np.linalg.solve(H, np.swapaxes(Fpth, 1, 2))  # H^-1 F_th,p (K, n, 6)
+    hess = -Fpth @ X
+    hess[:, :3, :3] += P1m
+    hess[:, 3:, 3:] += P2m
+    for i, w in enumerate(warms):
+        w.update(k=int(ks[i]), th=th[i].copy(), p=pcat[i].copy(), S=-X[i])
+    return m["F"], grad, hess, m["y"]
+
+
+def ellipsoid_wrap(p1, p2, dims, n_chords: int = 32, _warm=None):
+    """Shortest equal-chord path from p1 to p2 (local frame) around an ellipsoid x^2/a^2+... = 1.
+
+    Returns (l, grad (6,), hess (6,6), active, vertices (n+1,3) or None). See the module docstring
+    for the length function and its exact derivatives. ``_warm``: optional dict, the previous
+    solution (scratch, updated in place) used as the start.
+    """
+    dims = np.asarray(dims, float)
+    p1, p2 = np.asarray(p1, float), np.asarray(p2, float)
+    if not _segment_hits_ellipsoid(p1, p2, dims):
+        return (*_straight(p1, p2), False, None)
+    warm = {} if _warm is None else _warm
+    L, g, h, y = _ellipsoid_solve(p1[None], p2[None], dims[None], int(n_chords), [warm])
+    return L[0], g[0], h[0], True, y[0]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -396,7 +545,12 @@ class PathEvaluation:
 
 
 class MusclePaths:
-    """Musculotendon paths of a :class:`MuscleSet`, built once, evaluated at any KinematicState."""
+    """Musculotendon paths of a :class:`MuscleSet`, built once, evaluated at any KinematicState.
+
+    ``evaluate`` keeps per-wrap scratch (the last ellipsoid solution, used as a warm start with a
+    first-order predictor), so an instance is not thread-safe; results do not depend on it beyond
+    the solver tolerance.
+    """
 
     def __init__(self, muscle_set: MuscleSet, ellipsoid_chords: int = 32):
         self.muscle_set = muscle_set
@@ -416,7 +570,7 @@ class MusclePaths:
         self._body = np.array(bodies)
         self._by_body = [np.flatnonzero(self._body == b) for b in range(3)]
         straight_a, straight_b, straight_m = [], [], []
-        self._wraps = []  # (muscle, ia, ib, kind, params, body, R0, c0, segment)
+        self._wraps = []  # (muscle, ia, ib, wrap object, body, R0, c0, segment)
         for i, m in enumerate(muscle_set.muscles):
             wrapped = {w.segment: muscle_set.wrap_object(w.object) for w in m.wraps}
             idx = self._muscle_points[i]
@@ -426,16 +580,27 @@ class MusclePaths:
                     w = wrapped[s]
                     self._wraps.append((i, a, b, w, BODY_INDEX[w.body], rotation_xyz(w.xyz_body_rotation),
                                         np.array(w.translation, float), s))
-                elif self._body[a] == self._body[b]:
-                    # a segment fixed in one body: constant length
-                    straight_a.append(a), straight_b.append(b), straight_m.append(i)
                 else:
                     straight_a.append(a), straight_b.append(b), straight_m.append(i)
-        self._sa = np.array(straight_a)
-        self._sb = np.array(straight_b)
-        self._sm = np.array(straight_m)
+        self._sa = np.array(straight_a, int)
+        self._sb = np.array(straight_b, int)
+        self._sm = np.array(straight_m, int)
         self._n = len(muscle_set.muscles)
-        self._warm = {}  # scratch: last ellipsoid-path vertices per wrapped segment (warm start)
+        # wrap constants (q-independent), grouped by the body carrying the wrap object
+        nw = len(self._wraps)
+        self._wm = np.array([w[0] for w in self._wraps], int)
+        self._wab = np.array([[w[1], w[2]] for w in self._wraps], int).reshape(nw, 2)
+        self._wkind = [w[3].kind for w in self._wraps]
+        self._wdims = [np.asarray(w[3].dimensions, float) if w[3].kind == "ellipsoid" else None
+                       for w in self._wraps]
+        self._wgroups = []
+        for b in range(3):
+            ws = np.array([j for j, w in enumerate(self._wraps) if w[4] == b], int)
+            if ws.size:
+                R0 = np.repeat(np.array([self._wraps[j][5] for j in ws]), 2, axis=0)
+                c0 = np.repeat(np.array([self._wraps[j][6] for j in ws]), 2, axis=0)
+                self._wgroups.append((b, ws, R0, c0))
+        self._warm = {}  # scratch: last ellipsoid-path solution per wrapped segment (warm start)
 
     def evaluate(self, state: KinematicState, second_order: bool = True) -> PathEvaluation:
         """L_MT (13,), dL/dq (13, 12) and (if ``second_order``) d2L/dq2 (13, 12, 12), exact."""
@@ -468,34 +633,58 @@ class MusclePaths:
             d2ls = (np.einsum("sak,saj->skj", PD, D) / ls[:, None, None]
                     + np.einsum("sa,sakj->skj", e, d2x[self._sb] - d2x[self._sa]))
             np.add.at(d2L, self._sm, d2ls)
-        # wrapped segments
+        # wrapped segments: end points in the wrap frames (batched per carrying body)
+        nw = len(self._wraps)
         active = np.zeros(n, bool)
-        wrap_pts = {}
-        for (i, a, b, w, wb, R0, c0, seg) in self._wraps:
-            ab = np.array([a, b])
-            u, du, d2u = _relative_coordinates(x[ab], dx[ab], None if d2x is None else d2x[ab],
-                                               body_states[wb], R0, c0)
-            if w.kind == "cylinder":
-                l, g, h, act, pts = cylinder_wrap(u[0], u[1], w.radius, w.quadrant, w.length)
-            else:
-                warm = self._warm.setdefault((i, seg), [None, ()])
-                try:
-                    l, g, h, act, pts = ellipsoid_wrap(u[0], u[1], w.dimensions, self.ellipsoid_chords,
-                                                       _warm=warm)
-                except MuscleSolveError:  # retry from the cold start before giving up
-                    warm[:] = [None, ()]
-                    l, g, h, act, pts = ellipsoid_wrap(u[0], u[1], w.dimensions, self.ellipsoid_chords,
-                                                       _warm=warm)
-            U = du.reshape(6, NQ)
-            L[i] += l
-            dL[i] += g @ U
+        if nw == 0:
+            return PathEvaluation(L, dL, d2L, tuple(x[idx] for idx in self._muscle_points), active)
+        u = np.empty((nw, 2, 3))
+        U = np.empty((nw, 2, 3, NQ))
+        d2U = np.empty((nw, 2, 3, NQ, NQ)) if second_order else None
+        for b, ws, R0, c0 in self._wgroups:
+            pts = self._wab[ws].ravel()
+            ub, dub, d2ub = _relative_coordinates(x[pts], dx[pts], None if d2x is None else d2x[pts],
+                                                  body_states[b], R0, c0)
+            u[ws], U[ws] = ub.reshape(-1, 2, 3), dub.reshape(-1, 2, 3, NQ)
             if second_order:
-                d2L[i] += U.T @ h @ U + np.einsum("a,akj->kj", g, d2u.reshape(6, NQ, NQ))
-            if act:
-                active[i] = True
-                RW = np.eye(3) if wb == 0 else body_states[wb].rotation
-                tW = np.zeros(3) if wb == 0 else body_states[wb].translation
-                wrap_pts[(i, seg)] = (pts @ R0.T + c0) @ RW.T + tW
+                d2U[ws] = d2ub.reshape(-1, 2, 3, NQ, NQ)
+        lw = np.empty(nw)
+        gw = np.empty((nw, 6))
+        hw = np.empty((nw, 6, 6))
+        wact = np.zeros(nw, bool)
+        wpts = [None] * nw
+        ell = []
+        for j, kind in enumerate(self._wkind):
+            w = self._wraps[j][3]
+            if kind == "cylinder":
+                lw[j], gw[j], hw[j], wact[j], wpts[j] = cylinder_wrap(u[j, 0], u[j, 1], w.radius, w.quadrant,
+                                                                      w.length)
+            elif _segment_hits_ellipsoid(u[j, 0], u[j, 1], self._wdims[j]):
+                ell.append(j)
+            else:
+                lw[j], gw[j], hw[j] = _straight(u[j, 0], u[j, 1])
+        if ell:  # all wrapped ellipsoid segments in one batched solve
+            warms = [self._warm.setdefault((self._wraps[j][0], self._wraps[j][7]), {}) for j in ell]
+            lw[ell], gw[ell], hw[ell], y = _ellipsoid_solve(u[ell, 0], u[ell, 1],
+                                                            np.array([self._wdims[j] for j in ell]),
+                                                            self.ellipsoid_chords, warms)
+            wact[ell] = True
+            for j, yj in zip(ell, y):
+                wpts[j] = yj
+        Uf = U.reshape(nw, 6, NQ)
+        np.add.at(L, self._wm, lw)
+        np.add.at(dL, self._wm, np.einsum("wa,wak->wk", gw, Uf))
+        if second_order:
+            d2w = (np.einsum("wak,wab,wbj->wkj", Uf, hw, Uf)
+                   + np.einsum("wa,wakj->wkj", gw, d2U.reshape(nw, 6, NQ, NQ)))
+            np.add.at(d2L, self._wm, d2w)
+        active[self._wm[wact]] = True
+        wrap_pts = {}
+        for j in np.flatnonzero(wact):
+            i, wb, R0, c0, seg = (self._wraps[j][k] for k in (0, 4, 5, 6, 7))
+            RW = np.eye(3) if wb == 0 else body_states[wb].rotation
+            tW = np.zeros(3) if wb == 0 else body_states[wb].translation
+            wrap_pts[(i, seg)] = (wpts[j] @ R0.T + c0) @ RW.T + tW
         points = []
         for i, idx in enumerate(self._muscle_points):
             chain = [x[idx[0]][None]]

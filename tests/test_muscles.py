@@ -301,3 +301,18 @@ def test_generalized_force_and_its_jacobian(muscle_set, model):
     h = 1e-6
     fd = np.column_stack([(tau(q + h * e)[0] - tau(q - h * e)[0]) / (2 * h) for e in np.eye(12)])
     np.testing.assert_allclose(jac, fd, atol=1e-3 * np.abs(jac).max())
+
+
+def test_ellipsoid_warm_start_does_not_change_the_result(muscle_set, model):
+    """The warm-started batched Newton (predictor from the last solution) and a fresh instance
+    (damped cold start) converge to the same vertex path, so L, dL/dq, d2L/dq2 agree."""
+    kin, _ = model
+    warm = MusclePaths(muscle_set)
+    for deg in (5.0, 15.0, 30.0, 40.0):  # continuation; cold starts fail near 25, 35, 45 deg (docs)
+        st = kin.compute(lenhart_pose_to_q(math.radians(deg), math.radians(30)))
+        a = warm.evaluate(st)
+        b = MusclePaths(muscle_set).evaluate(st)
+        assert a.wrap_active[[warm.names.index(n) for n in ELLIPSOID_MUSCLES]].any()
+        np.testing.assert_allclose(a.length, b.length, atol=1e-12)
+        np.testing.assert_allclose(a.jacobian, b.jacobian, atol=1e-9)
+        np.testing.assert_allclose(a.hessian, b.hessian, atol=1e-6)

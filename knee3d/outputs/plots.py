@@ -118,3 +118,62 @@ def plot_calibration(res, path, targets=None, before=None, after=None):
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return Path(path)
+
+
+def _col(rows, key):
+    return np.array([float(r.get(key, np.nan)) if r.get(key, "") not in ("", None) else np.nan for r in rows])
+
+
+def plot_torque(tables: dict, targets, path):
+    """Torque-angle curves of the sweeps against the human mean +- 1 SD (Anderson et al. 2007)."""
+    plt = _pyplot()
+    fig, axs = plt.subplots(1, len(tables), figsize=(5.5 * len(tables), 4.2), squeeze=False)
+    for ax, (task, rows) in zip(axs[0], tables.items()):
+        f = _col(rows, "flexion_deg")
+        ok = np.array([str(r["converged"]).lower() == "true" for r in rows])
+        t = targets[task]
+        ax.fill_between(t["flexion_deg"], t["mean"] - t["sd"], t["mean"] + t["sd"], color="0.85",
+                        label="human mean +- 1 SD")
+        ax.plot(t["flexion_deg"], t["mean"], "k--", lw=1)
+        ax.plot(f[ok], _col(rows, "torque_Nm")[ok], "o-", color="C0", ms=3, label="knee3d")
+        if (~ok).any():
+            ax.plot(f[~ok], np.zeros((~ok).sum()), "x", color="C3", label="not converged")
+        ax.set_title(f"maximum isometric {task}")
+        ax.set_xlabel("flexion (deg)")
+        ax.set_ylabel("knee torque (N m)")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return Path(path)
+
+
+def plot_sweep_forces(tables: dict, path):
+    """Per task: muscle forces, contact forces, cruciate bundles, collateral/capsule bundles."""
+    plt = _pyplot()
+    groups = [
+        ("muscle forces (N)", [k for k in tables[next(iter(tables))][0] if k.startswith("mus_") and k.endswith("_N")]),
+        ("contact and patellar ligament forces (N)", ["tf_medial_N", "tf_lateral_N", "tf_total_N", "pf_medial_N",
+                                                      "pf_lateral_N", "pf_total_N", "patellar_ligament_N"]),
+        ("cruciate bundle forces (N)", ["lig_aAC_N", "lig_pAC_N", "lig_aPC_N", "lig_pPC_N"]),
+        ("collateral and capsule forces (N)", ["lig_aMC_N", "lig_cMC_N", "lig_pMC_N", "lig_aCM_N", "lig_pCM_N",
+                                               "lig_LCL_N", "lig_mCAP_N", "lig_lCAP_N"]),
+    ]
+    fig, axs = plt.subplots(len(tables), 4, figsize=(20, 4.2 * len(tables)), squeeze=False)
+    for row_axes, (task, rows) in zip(axs, tables.items()):
+        f = _col(rows, "flexion_deg")
+        ok = np.array([str(r["converged"]).lower() == "true" for r in rows])
+        for ax, (title, keys) in zip(row_axes, groups):
+            for k in keys:
+                v = _col(rows, k)
+                if np.nanmax(np.abs(v[ok]), initial=0.0) > 1.0:
+                    ax.plot(f[ok], v[ok], "-", label=k.replace("mus_", "").replace("lig_", "").replace("_N", ""))
+            ax.set_title(f"{task}: {title}")
+            ax.set_xlabel("flexion (deg)")
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return Path(path)

@@ -91,3 +91,61 @@ def write_csv(rows: list[dict], path: str | Path) -> Path:
 def read_csv(path: str | Path) -> list[dict]:
     with Path(path).open() as fh:
         return list(csv.DictReader(fh))
+
+
+def isometric_columns(knee, result) -> dict:
+    """One row of an isometric sweep table (names as in the issue tracker and docs/isometric.md)."""
+    from ..isometric import EXTENSORS
+    row = {
+        "flexion_deg": np.degrees(result.flexion_rad),
+        "converged": bool(result.converged),
+        "status": result.status,
+        "iterations": result.iterations,
+        "residual_norm": result.residual_norm,
+        "torque_Nm": result.torque_Nm,
+    }
+    st = result.state
+    row["pad_force_N"] = (-result.task.sign * st.pad_force_N) if st is not None else np.nan
+    row.update(tibial_pose_columns(result))
+    for k in ("tibia_force_residual_N", "tibia_moment_residual_Nm", "patella_force_residual_N",
+              "patella_moment_residual_Nm", "gap_residual_m", "length_residual_m"):
+        row[k] = getattr(result, k)
+    names = knee.muscle_names
+    if st is None:
+        return row
+    for n, F in zip(names, st.muscle_forces):
+        row[f"mus_{n}_N"] = F
+    row["quadriceps_N"] = float(sum(F for n, F in zip(names, st.muscle_forces) if n in EXTENSORS))
+    for n, L, r, a in zip(names, st.muscle_lengths, st.muscle_moment_arms[:, 3], st.activation):
+        row[f"mus_{n}_length_mm"] = 1e3 * L
+        row[f"mus_{n}_flexion_moment_arm_mm"] = 1e3 * r
+        row[f"mus_{n}_activation"] = a
+    for n, T, e in zip(knee.passive.ligaments.names, st.ligaments.tensions, st.ligaments.strains):
+        row[f"lig_{n}_N"] = T
+        row[f"lig_{n}_strain"] = e
+    con = st.contact
+    for i, comp in enumerate(("medial", "lateral")):
+        row[f"tf_{comp}_N"] = con.force[i]
+    row["tf_total_N"] = float(con.force.sum())
+    for i, comp in enumerate(("medial", "lateral")):
+        row[f"tf_{comp}_depth_mm"] = 1e3 * con.depth[i]
+        row[f"tf_{comp}_depth_ratio"] = con.depth_ratio[i]
+        row[f"tf_{comp}_area_mm2"] = 1e6 * con.area[i]
+        for axis, v in zip("xyz", con.femur_points[i]):
+            row[f"tf_{comp}_point_{axis}_mm"] = 1e3 * v
+    for i, comp in enumerate(("medial", "lateral")):
+        row[f"pf_{comp}_N"] = st.pf_force[i]
+    row["pf_total_N"] = float(st.pf_force.sum())
+    for i, comp in enumerate(("medial", "lateral")):
+        for axis, v in zip("xyz", st.patellofemoral.groove_points[i]):
+            row[f"pf_{comp}_point_{axis}_mm"] = 1e3 * v
+    row["patellar_ligament_N"] = st.patellar_ligament_N
+    for n, T in zip(knee.stabilizers.names, st.stabilizers.tensions):
+        row[f"pfl_{n}_N"] = T
+    q = result.q
+    for i, name in enumerate(("x", "y", "z")):
+        row[f"patella_{name}_mm"] = 1e3 * q[6 + i]
+    row["patella_flexion_deg"] = np.degrees(q[9])
+    row["patella_tilt_deg"] = np.degrees(q[10])
+    row["patella_rotation_deg"] = np.degrees(q[11])
+    return row

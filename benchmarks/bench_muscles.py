@@ -1,0 +1,66 @@
+"""Timing of MusclePaths.evaluate (13 musculotendon paths, wraps, exact dL/dq and d2L/dq2).
+
+    python benchmarks/bench_muscles.py            # all figures
+    python benchmarks/bench_muscles.py --quick    # fewer repetitions
+
+Prints, at a few knee flexion angles (Lenhart pose, pf flexion 30 deg), the median wall time of
+one ``evaluate`` with and without second derivatives, in two regimes:
+* ``warm``: repeated at the same pose (the ellipsoid solve starts from its previous solution, as
+  in the Newton iterations of an equilibrium solve);
+* ``sweep``: consecutive poses 0.5 deg apart (continuation, as in an isometric sweep);
+and ``cold``: a fresh MusclePaths each call (no warm start available).
+The kinematics (``KneeKinematics.compute``) are evaluated once outside the timed region.
+"""
+
+import argparse
+import math
+import statistics
+import time
+
+import numpy as np
+
+from knee3d.kinematics import KneeKinematics
+from knee3d.muscle_parameters import load_muscle_set
+from knee3d.muscles import MusclePaths, MuscleSolveError, lenhart_pose_to_q
+
+
+def median_time(fn, repeat):
+    times = []
+    for _ in range(repeat):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return statistics.median(times)
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--quick", action="store_true")
+    args = ap.parse_args()
+    rep = 20 if args.quick else 200
+    ms = load_muscle_set()
+    kin = KneeKinematics(ms.shank.mass_kg, ms.shank.center_of_mass)
+    paths = MusclePaths(ms)
+    print("knee3d muscle-path benchmarks: median time of MusclePaths.evaluate (13 muscles)")
+    for deg in (10.0, 45.0, 90.0):
+        st = kin.compute(lenhart_pose_to_q(math.radians(deg), math.radians(30.0)))
+        paths.evaluate(st)  # warm start
+        wraps = [n for n, a in zip(paths.names, paths.evaluate(st).wrap_active) if a]
+        t2 = median_time(lambda: paths.evaluate(st, second_order=True), rep)
+        t1 = median_time(lambda: paths.evaluate(st, second_order=False), rep)
+        sweep = [kin.compute(lenhart_pose_to_q(math.radians(deg + 0.5 * i), math.radians(30.0)))
+                 for i in range(rep)]
+        it = iter(sweep)
+        ts = median_time(lambda: paths.evaluate(next(it), second_order=True), rep)
+        try:
+            tc = median_time(lambda: MusclePaths(ms).evaluate(st, second_order=True), max(5, rep // 10))
+            cold = f"{tc * 1e3:7.3f} ms"
+        except MuscleSolveError:
+            cold = "  fails"  # near the GRA straight/wrapped transition (docs/muscles.md)
+        print(f"  knee {deg:5.1f} deg  warm: 2nd order {t2 * 1e3:7.3f} ms, 1st order {t1 * 1e3:7.3f} ms"
+              f" | sweep 2nd order {ts * 1e3:7.3f} ms | cold 2nd order {cold}"
+              f" | active wraps: {', '.join(wraps) or '-'}")
+
+
+if __name__ == "__main__":
+    main()

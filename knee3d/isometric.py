@@ -1,0 +1,398 @@
+"""Maximum isometric knee extension and flexion: the full static equilibrium of tibia and patella.
+
+Unknowns at a prescribed flexion angle phi (15): the five other tibial coordinates, the patella's six,
+the two patellofemoral contact forces lambda_m, lambda_l, the patellar-ligament tension T and the
+dynamometer pad force P. Equations (15, Kim 1998 eq. 6):
+
+* tibia (6): ligaments + tibiofemoral contact + gravity + pad + patellar ligament + muscles = 0
+  (the flexion equation is balanced by the pad force);
+* patella (6, massless): quadriceps + patellar ligament + patellofemoral contacts (+ the soft
+  patellofemoral ligaments mPFL, lPFL) = 0, exactly;
+* patellofemoral contact (2, rigid, Kim eq. 3): complementarity gap_i >= 0, lambda_i >= 0,
+  gap_i lambda_i = 0, written as the Fischer-Burmeister equation
+  phi(kappa gap, lambda) = kappa gap + lambda - sqrt((kappa gap)^2 + lambda^2 + 2 mu^2) = 0 with
+  kappa = 1e5 N/m (units) and mu = 1e-6 N (smoothing of the corner; shifts gap lambda by mu^2);
+  a facet in lift-off has lambda = 0 and an open gap;
+* patellar ligament (1): inextensible, |x_tuberosity - x_apex| = L_PL.
+
+The pad pushes perpendicular to the shank in the sagittal plane at ``pad_distance_m`` below the
+knee origin along -y_T; P > 0 pushes the shank anteriorly (it resists flexion), P < 0 posteriorly.
+The Jacobian is exact and the solver is :func:`~knee3d.equilibrium.newton_solve`.
+
+Reported torque (what a dynamometer reports after its gravity correction): the knee's net moment
+about the flexion coordinate in the task direction, torque = s (tau_pad + tau_gravity) with
+s = +1 for extension and -1 for flexion, i.e. the moment of the pad force about the femoral
+flexion axis corrected by the moment of the limb's weight at the same pose.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .equilibrium import SEATED_GRAVITY, PassiveKnee, SolverOptions, newton_solve
+from .errors import ContactError, Knee3dError
+from .kinematics import FLEXION, NQ, BodyState, point_jacobians, wrench_generalized_force
+from .ligaments import LigamentSet
+from .muscles import HillModel, MusclePaths, MuscleSolveError
+from .patellofemoral import PatellofemoralContact
+
+EXTENSORS = ("RF", "VMED", "VINT", "VLAT")
+FLEXORS = ("BFSH", "BFLH", "TEN", "MEM", "GASLAT", "GASMED", "GRA", "SAR")
+# muscles in neither group (TFL) are agonists where their moment arm points in the task direction
+TASKS = ("extension", "flexion")
+Q_FREE = np.array([0, 1, 2, 4, 5, 6, 7, 8, 9, 10, 11])
+N_UNKNOWNS = 15
+KAPPA_GAP = 1e5  # N/m
+KAPPA_LENGTH = 1e5  # N/m
+FB_SMOOTHING_N = 1e-6
+GAP_TOL_M = 1e-9
+
+
+@dataclass(frozen=True)
+class IsometricTask:
+    """Which exercise: ``extension`` (extensors a = 1, flexors passive) or ``flexion`` (the reverse);
+    ``cocontraction``: activation of the antagonists (default 0, passive)."""
+
+    name: str = "extension"
+    cocontraction: float = 0.0
+
+    def __post_init__(self):
+        if self.name not in TASKS:
+            raise Knee3dError(f"unknown task {self.name!r}; valid tasks: {', '.join(TASKS)}")
+        if not 0.0 <= self.cocontraction <= 1.0:
+            raise Knee3dError(f"cocontraction must lie in [0, 1], got {self.cocontraction}")
+
+    @property
+    def sign(self) -> float:
+        return 1.0 if self.name == "extension" else -1.0
+
+
+@dataclass
+class IsometricState:
+    q: np.ndarray
+    activation: np.ndarray
+    kinematics: object
+    ligaments: object
+    contact: object
+    patellofemoral: object
+    stabilizers: object
+    muscle_lengths: np.ndarray
+    muscle_moment_arms: np.ndarray  # (13, NQ) = -dL/dq
+    muscle_forces: np.ndarray
+    hill: object
+    pf_force: np.ndarray  # (2,)
+    patellar_ligament_N: float
+    pad_force_N: float
+    pad_point: np.ndarray
+    pad_direction: np.ndarray
+    generalized_force: np.ndarray  # (NQ,)
+    tau_pad: np.ndarray
+    tau_gravity: np.ndarray
+
+
+@dataclass
+class IsometricResult:
+    task: IsometricTask
+    flexion_rad: float
+    z: np.ndarray
+    q: np.ndarray
+    converged: bool
+    status: str
+    message: str
+    iterations: int
+    residual: np.ndarray
+    residual_norm: float
+    tibia_force_residual_N: float
+    tibia_moment_residual_Nm: float
+    patella_force_residual_N: float
+    patella_moment_residual_Nm: float
+    gap_residual_m: float
+    length_residual_m: float
+    jacobian_condition: float
+    torque_Nm: float
+    log: tuple = field(default=(), repr=False)
+    state: IsometricState | None = field(default=None, repr=False)
+    patella_unloaded: bool = False
+
+
+class IsometricKnee:
+    """Tibia + patella + 12 ligaments + 2 TF contacts + 2 rigid PF contacts + patellar ligament +
+    13 muscles + pad; built once from the knee, muscle and patellofemoral parameters."""
+
+    def __init__(self, params, muscle_set, pf_geometry, pad_distance_m: float = 0.35):
+        if not 0.1 <= pad_distance_m <= 0.6:
+            raise Knee3dError(f"pad distance must lie in [0.1, 0.6] m below the knee, got {pad_distance_m}")
+        self.params = params
+        self.muscle_set = muscle_set
+        self.pf_geometry = pf_geometry
+        self.passive = PassiveKnee(params)
+        self.kinematics = self.passive.kinematics
+        self.paths = MusclePaths(muscle_set)
+        self.hill = HillModel(muscle_set)
+        self.muscle_names = tuple(self.paths.names)
+        self.pf = PatellofemoralContact(pf_geometry)
+        g = pf_geometry
+        self.apex = np.asarray(g.patellar_ligament.patella_point_m, float)
+        self.tuberosity = np.asarray(g.patellar_ligament.tibia_point_m, float)
+        # inextensible, at the length between the mean Lenhart 2015 PT attachments at the zero pose
+        # (the strands are within 0-2 % of slack there)
+        self.pl_length = float(g.patellar_ligament.length_zero_pose_m)
+        st = g.stabilizers
+        self.stabilizers = LigamentSet.from_bundles(
+            [s.name for s in st], [s.stiffness for s in st], [s.reference_strain for s in st],
+            [s.femur_point_m for s in st], [s.patella_point_m for s in st], params.ligament_law.transition_strain,
+            reference_length=[s.reference_length_m for s in st])
+        self.pad_point_body = np.array([0.0, -pad_distance_m, 0.0])
+        self.pad_distance_m = pad_distance_m
+        self.gravity = SEATED_GRAVITY
+        self._ext = np.array([n in EXTENSORS for n in self.muscle_names])
+        self._flex = np.array([n in FLEXORS for n in self.muscle_names])
+        self.scale = np.ones(N_UNKNOWNS)
+        self.scale[3:6] = 1 / 0.05  # tibial moments -> N
+        self.scale[9:12] = 1 / 0.02  # patellar moments -> N
+
+    # ------------------------------------------------------------------------------------------
+    def activation(self, task: IsometricTask, moment_arms_flexion: np.ndarray) -> np.ndarray:
+        """a = 1 for the task's agonists, ``cocontraction`` for the others. Muscles of neither
+        fixed group (TFL) count as agonists where their flexion moment arm (-dL/dphi) points in
+        the task's direction at the start pose."""
+        ago = self._ext if task.name == "extension" else self._flex
+        other = ~(self._ext | self._flex)
+        direction = -task.sign  # extension: negative flexion moment arm
+        ago = ago | (other & (np.sign(moment_arms_flexion) == direction))
+        return np.where(ago, 1.0, task.cocontraction)
+
+    def q_from_z(self, z, flexion_rad) -> np.ndarray:
+        q = np.zeros(NQ)
+        q[Q_FREE] = z[:11]
+        q[FLEXION] = flexion_rad
+        return q
+
+    def evaluate(self, z, flexion_rad, activation, derivatives=True, details=False):
+        """Residual (15,), its exact Jacobian (15, 15) and the state at unknowns ``z``."""
+        q = self.q_from_z(z, flexion_rad)
+        lam = z[11:13]
+        T = z[13]
+        P = z[14]
+        kin = self.kinematics.compute(q, derivatives)
+        tib, pat = kin.tibia, kin.patella
+        lig = self.passive.ligaments.evaluate(tib, derivatives)
+        con = self.passive.contact.evaluate(tib, derivatives, details)
+        stab = self.stabilizers.evaluate(pat, derivatives)
+        paths = self.paths.evaluate(kin, second_order=derivatives)
+        hill = self.hill.solve(paths.length, activation)
+        F = hill.tendon_force
+        pf = self.pf.evaluate(kin, derivatives)
+        if pf.dgap_dq is None:  # first derivative by the envelope theorem: -J^T [n; x x n]
+            Jp = pat.jacobian
+            dgap = -(pf.normals @ Jp[:3] + np.cross(pf.groove_points, pf.normals) @ Jp[3:])
+        else:
+            dgap = pf.dgap_dq
+        nq = NQ
+        # patellar ligament (inextensible): forces -T u on the tibia, +T u on the patella
+        xt = tib.points_to_world(self.tuberosity[None])[0]
+        xa = pat.points_to_world(self.apex[None])[0]
+        d = xt - xa
+        L = np.sqrt(d @ d)
+        u = d / L
+        Jt = point_jacobians(xt[None], tib.jacobian)[0]
+        Ja = point_jacobians(xa[None], pat.jacobian)[0]
+        dd = Jt - Ja
+        grad_c = u @ dd  # (nq,)
+        du = (np.eye(3) - np.outer(u, u)) @ dd / L
+        # pad: perpendicular to the shank in the sagittal plane
+        y_t = tib.rotation[:, 1]
+        w = np.array([y_t[1], -y_t[0], 0.0])  # y_T x z_F
+        nw = np.sqrt(w @ w)
+        e_pad = w / nw
+        x_pad = tib.points_to_world(self.pad_point_body[None])[0]
+        com = tib.points_to_world(np.asarray(self.params.shank.com_m, float)[None])[0]
+        f_grav = self.params.shank.mass_kg * self.gravity
+
+        # tibia: every point force in one wrench
+        dy = np.cross(tib.jacobian[3:].T, y_t).T  # (3, nq)
+        dw = np.array([dy[1], -dy[0], np.zeros(nq)])
+        de = (np.eye(3) - np.outer(e_pad, e_pad)) @ dw / nw
+        x_T = np.concatenate([lig.tibia_points, con.femur_points, [com, x_pad, xt]])
+        f_T = np.concatenate([lig.forces_on_tibia, con.forces_on_tibia, [f_grav, P * e_pad, -T * u]])
+        x_P = np.concatenate([stab.tibia_points, [xa]])
+        f_P = np.concatenate([stab.forces_on_tibia, [T * u]])
+        J = None
+        if derivatives:
+            df_T = np.concatenate([lig.dforces_dq, con.dforces_dq, np.zeros((1, 3, nq)), (P * de)[None],
+                                   (-T * du)[None]])
+            dx_T = np.concatenate([point_jacobians(lig.tibia_points, tib.jacobian), con.dpoints_dq,
+                                   point_jacobians(np.array([com, x_pad, xt]), tib.jacobian)])
+            df_P = np.concatenate([stab.dforces_dq, (T * du)[None]])
+            tau_T, dtau_T = wrench_generalized_force(tib, x_T, f_T, df_T, dx_dq=dx_T)
+            tau_P, dtau_P = wrench_generalized_force(pat, x_P, f_P, df_P)
+        else:
+            tau_T, _ = wrench_generalized_force(tib, x_T, f_T)
+            tau_P, _ = wrench_generalized_force(pat, x_P, f_P)
+        tau_m = -F @ paths.jacobian
+        tau_pf = lam @ dgap
+        tau = tau_T + tau_P + tau_m + tau_pf
+        # residual
+        a_fb = KAPPA_GAP * pf.gap
+        root = np.sqrt(a_fb**2 + lam**2 + 2 * FB_SMOOTHING_N**2)
+        r = np.concatenate([tau[:6], tau[6:], a_fb + lam - root, [KAPPA_LENGTH * (L - self.pl_length)]])
+        if derivatives:
+            dtau = dtau_T + dtau_P
+            dtau -= np.einsum("m,mi,mj->ij", hill.dforce_dlength, paths.jacobian, paths.jacobian)
+            dtau -= np.einsum("m,mij->ij", F, paths.hessian)
+            dtau += np.einsum("c,cij->ij", lam, pf.d2gap_dq2)
+            J = np.zeros((N_UNKNOWNS, N_UNKNOWNS))
+            J[:12, :11] = dtau[:, Q_FREE]
+            J[:12, 11:13] = pf.dgap_dq.T
+            J[:12, 13] = -self._unit_generalized(tib, pat, xt, xa, u)
+            J[:12, 14] = self._pad_generalized(tib, x_pad, e_pad)
+            dphi_da = 1 - a_fb / root
+            dphi_db = 1 - lam / root
+            J[12:14, :11] = (dphi_da * KAPPA_GAP)[:, None] * pf.dgap_dq[:, Q_FREE]
+            J[12, 11] = dphi_db[0]
+            J[13, 12] = dphi_db[1]
+            J[14, :11] = KAPPA_LENGTH * grad_c[Q_FREE]
+        state = None
+        if details:
+            tau_pad = self._pad_generalized(tib, x_pad, e_pad) * P
+            tau_grav, _ = wrench_generalized_force(tib, com[None], f_grav[None])
+            state = IsometricState(q, activation, kin, lig, con, pf, stab, paths.length, -paths.jacobian, F, hill,
+                                   lam.copy(), float(T), float(P), x_pad, e_pad, tau, tau_pad, tau_grav)
+        return r, J, state
+
+    def evaluate_tibia_only(self, z, flexion_rad, activation):
+        """The 6 tibial equations with an unloaded patella (T = lambda = 0) and their Jacobian
+        (6, 15); muscles act on the tibia through their tibial attachments only."""
+        r, J, st = self.evaluate(z, flexion_rad, activation)
+        return r[:6], J[:6], st
+
+    @staticmethod
+    def _unit_generalized(tib, pat, xt, xa, u):
+        """Generalized force of a unit tension: -u on the tibia at xt, +u on the patella at xa."""
+        a, _ = wrench_generalized_force(tib, xt[None], -u[None])
+        b, _ = wrench_generalized_force(pat, xa[None], u[None])
+        return -(a + b)
+
+    @staticmethod
+    def _pad_generalized(tib, x_pad, e_pad):
+        t, _ = wrench_generalized_force(tib, x_pad[None], e_pad[None])
+        return t
+
+    # ------------------------------------------------------------------------------------------
+    def converged(self, r, opts: SolverOptions, z=None) -> bool:
+        ok = (np.all(np.abs(r[[0, 1, 2, 6, 7, 8]]) <= opts.force_tol_N)
+              and np.all(np.abs(r[[3, 4, 5, 9, 10, 11]]) <= opts.moment_tol_Nm)
+              and abs(r[14]) / KAPPA_LENGTH <= GAP_TOL_M)
+        if not ok:
+            return False
+        # complementarity within tolerance: |FB| in N <-> gap of active facets <= 1e-9 m
+        return bool(np.all(np.abs(r[12:14]) <= KAPPA_GAP * GAP_TOL_M))
+
+    @staticmethod
+    def limit(dz, opts: SolverOptions):
+        trans = np.abs(dz[[0, 1, 2, 5, 6, 7]]).max() / opts.max_translation_step_m
+        rot = np.abs(dz[[3, 4, 8, 9, 10]]).max() / opts.max_rotation_step_rad
+        worst = max(trans, rot)
+        return dz / worst if worst > 1.0 else dz
+
+
+SLACK_FORCE_N = 1e-6  # = the force tolerance: a quadriceps head below it is slack
+
+
+def quadriceps_slack(knee, z, flexion_rad, activation, tol_N: float = SLACK_FORCE_N):
+    """(True, q) when every quadriceps head carries less than ``tol_N`` (the equilibrium force
+    tolerance) with the patella seated in the groove (both facets touching, patellar ligament at
+    its length) at the tibial pose of z; q is that seated configuration."""
+    from .patellofemoral import seat_patella
+    q = knee.q_from_z(z, flexion_rad)
+    try:
+        q, _ = seat_patella(knee.pf, knee.kinematics, q, flexion_ratio=q[9] / q[3] if q[3] > 1e-6 else 0.7,
+                            ligament_length_m=knee.pl_length)
+        paths = knee.paths.evaluate(knee.kinematics.compute(q, False), second_order=False)
+        F = knee.hill.solve(paths.length, activation).tendon_force
+    except (ContactError, MuscleSolveError):
+        return False, None
+    return bool(np.all(F[knee._ext] < tol_N)), q
+
+
+def _solve_unloaded(knee, task, flexion_rad, z, activation, options):
+    """Tibia + pad when the quadriceps are slack: the patella then carries no load (patellar
+    ligament, contacts and stabilizers at zero force) and acts on nothing, and statics leave its
+    pose undetermined. Solves the 6 tibial equations for the 5 tibial coordinates and the pad."""
+    idx = np.array([0, 1, 2, 3, 4, 14])
+    z = z.copy()
+    z[11:14] = 0.0
+
+    def fun(y):
+        w = z.copy()
+        w[idx] = y
+        r, J, st = knee.evaluate_tibia_only(w, flexion_rad, activation)
+        return r, J[:, idx], st
+
+    out = newton_solve(fun, z[idx], knee.scale[:6],
+                       lambda r: (np.all(np.abs(r[:3]) <= options.force_tol_N)
+                                  and np.all(np.abs(r[3:6]) <= options.moment_tol_Nm)),
+                       lambda dy: np.concatenate([knee.limit(np.concatenate([dy[:5], np.zeros(10)]), options)[:5],
+                                                  dy[5:]]),
+                       options, recoverable=(ContactError, MuscleSolveError))
+    z[idx] = out.z
+    return z, out
+
+
+def solve_isometric(knee: IsometricKnee, task: IsometricTask, flexion_rad: float, z0, activation=None,
+                    options: SolverOptions = SolverOptions()) -> IsometricResult:
+    """Newton solve of the isometric equilibrium at ``flexion_rad`` from ``z0`` (15 unknowns).
+
+    If the full solve fails because the patella is unloaded (the quadriceps are slack, as in
+    maximum flexion near extension: statics then cannot fix the patella's pose), the tibia and
+    pad are solved with the patella at a pose where every patellar force is exactly zero, and
+    the result says ``patella_unloaded=True``.
+    """
+    z0 = np.asarray(z0, float)
+    if activation is None:
+        q0 = knee.q_from_z(z0, flexion_rad)
+        ma = -knee.paths.evaluate(knee.kinematics.compute(q0), second_order=False).jacobian[:, FLEXION]
+        activation = knee.activation(task, ma)
+    unloaded = False
+    slack = quadriceps_slack(knee, z0, flexion_rad, activation)
+    if slack[0]:
+        z_u, o = _solve_unloaded(knee, task, flexion_rad, z0, activation, options)
+        again = quadriceps_slack(knee, z_u, flexion_rad, activation) if o.status == "converged" else (False, None)
+        if again[0]:
+            z_u[5:11] = again[1][6:12]  # reported at the seated pose
+            r = np.zeros(N_UNKNOWNS)
+            r[:6] = o.r
+            out = type(o)(z_u, r, o.state, "converged", "converged (quadriceps slack: patella unloaded)", o.log,
+                          o.condition)
+            unloaded = True
+    if not unloaded:
+        out = newton_solve(lambda z: knee.evaluate(z, flexion_rad, activation), z0, knee.scale,
+                           lambda r: knee.converged(r, options), lambda dz: knee.limit(dz, options), options,
+                           recoverable=(ContactError, MuscleSolveError))
+    r = out.r
+    state = None
+    torque = float("nan")
+    if out.state is not None or np.all(np.isfinite(r)):
+        try:
+            _, _, state = knee.evaluate(out.z, flexion_rad, activation, derivatives=False, details=True)
+            torque = float(task.sign * (state.tau_pad[FLEXION] + state.tau_gravity[FLEXION]))
+        except (ContactError, MuscleSolveError):
+            state = None
+    status = out.status
+    fin = np.isfinite(r)
+    res = IsometricResult(
+        task=task, flexion_rad=float(flexion_rad), z=out.z.copy(), q=knee.q_from_z(out.z, flexion_rad),
+        converged=status == "converged", status=status,
+        message=out.message if status == "converged" else
+        f"{out.message}; stopped after {len(out.log)} iterations at scaled residual "
+        f"{np.linalg.norm(knee.scale * r) if fin.all() else float('inf'):.3e}",
+        iterations=len(out.log), residual=r.copy(),
+        residual_norm=float(np.linalg.norm(knee.scale * r)) if fin.all() else float("inf"),
+        tibia_force_residual_N=float(np.abs(r[0:3]).max()), tibia_moment_residual_Nm=float(np.abs(r[3:6]).max()),
+        patella_force_residual_N=float(np.abs(r[6:9]).max()),
+        patella_moment_residual_Nm=float(np.abs(r[9:12]).max()),
+        gap_residual_m=float(np.abs(r[12:14]).max() / KAPPA_GAP), length_residual_m=float(abs(r[14]) / KAPPA_LENGTH),
+        jacobian_condition=out.condition, torque_Nm=torque, log=out.log, state=state, patella_unloaded=unloaded)
+    return res

@@ -1,0 +1,269 @@
+"""Patellofemoral geometry and rigid contact (knee3d.patellofemoral)."""
+
+import math
+import re
+
+import numpy as np
+import pytest
+
+from knee3d.errors import ContactError, ParameterError
+from knee3d.kinematics import NQ, KneeKinematics, point_jacobians, wrench_generalized_force
+from knee3d.patellofemoral import (FACETS, PatellofemoralContact, default_patellofemoral_path,
+                                   load_patellofemoral, seat_patella)
+
+TILT = 0.1  # rad, rotation about the patellar long axis (q[11]) that lets both facets touch (docs)
+
+
+@pytest.fixture(scope="module")
+def geometry():
+    return load_patellofemoral()
+
+
+@pytest.fixture(scope="module")
+def kinematics():
+    return KneeKinematics(3.5, [0.0, -0.2, 0.0])
+
+
+@pytest.fixture(scope="module")
+def track(geometry, kinematics):
+    """Seated patella (both gaps zero, patellar ligament at its zero-pose length) every 10 deg."""
+    contact = PatellofemoralContact(geometry)
+    out = []
+    for phi in np.radians(np.arange(0, 121, 10)):
+        q = np.zeros(NQ)
+        q[3], q[11] = phi, TILT
+        out.append(seat_patella(contact, kinematics, q))
+    return out
+
+
+def _fd(fun, x, h):
+    cols = []
+    for j in range(x.size):
+        e = np.zeros_like(x)
+        e[j] = h
+        cols.append((np.asarray(fun(x + e)) - np.asarray(fun(x - e))) / (2 * h))
+    return np.stack(cols, -1)
+
+
+# ---------------------------------------------------------------------------------- surfaces
+@pytest.mark.parametrize("side", FACETS)
+def test_surface_value_gradient_hessian_match_finite_differences(geometry, side, rng):
+    s = geometry.groove(side)
+    th = rng.uniform(*s.theta_range_rad, 6)
+    z = rng.uniform(*s.z_range_m, 6)
+    on = s.point(th, z)
+    np.testing.assert_allclose(s.value(on), 0.0, atol=1e-15)
+    for x in on + rng.normal(0, 0.002, on.shape):  # on and off the surface
+        g = _fd(lambda y: s.value(y), x, 1e-6)
+        np.testing.assert_allclose(s.gradient(x), g, rtol=1e-7, atol=1e-9)
+        H = _fd(lambda y: s.gradient(y), x, 1e-6)
+        np.testing.assert_allclose(s.hessian(x), H, rtol=1e-6, atol=1e-6 * np.abs(H).max())
+        np.testing.assert_allclose(s.hessian(x), s.hessian(x).T, atol=1e-12)
+
+
+@pytest.mark.parametrize("side", FACETS)
+def test_parametric_derivatives_and_outward_normal(geometry, side, rng):
+    s = geometry.groove(side)
+    u = np.array([rng.uniform(*s.theta_range_rad), rng.uniform(*s.z_range_m)])
+    x, xu, xuu = s.point_derivatives(*u)
+    np.testing.assert_allclose(xu, _fd(lambda v: s.point(*v), u, 1e-7), rtol=1e-6, atol=1e-10)
+    np.testing.assert_allclose(xuu, _fd(lambda v: s.point_derivatives(*v)[1], u, 1e-6), rtol=1e-5, atol=1e-8)
+    # the implicit gradient is normal to the parametric tangents and points away from the axis
+    g = s.gradient(x)
+    np.testing.assert_allclose(g @ xu, 0.0, atol=1e-12)
+    radial = np.array([x[0] - s.axis_point_m[0], x[1] - s.axis_point_m[1], 0.0])
+    assert g @ radial > 0
+
+
+def test_principal_curvatures_of_a_cylinder_profile(geometry):
+    """A constant profile rho = R is a circular cylinder: curvatures 0 and 1/R (convex > 0)."""
+    import dataclasses
+    s = geometry.groove("medial")
+    R = 0.025
+    cyl = dataclasses.replace(s, coefficients_m=(R,) + (0.0,) * 14)
+    k, d1, d2 = cyl.principal_curvatures(cyl.point(0.3, 0.0))
+    np.testing.assert_allclose(k, [0.0, 1.0 / R], atol=1e-9)
+    assert abs(d1[2]) == pytest.approx(1.0)  # flat along the axis
+
+
+# ---------------------------------------------------------------------------------- geometry
+def test_facets_meet_at_130_degrees_and_face_the_femur(geometry):
+    assert math.degrees(geometry.interfacet_angle_rad) == pytest.approx(130.0, abs=1e-9)
+    for f in geometry.facets:
+        n = np.array(f.normal)
+        assert np.linalg.norm(n) == pytest.approx(1.0)
+        assert n[0] < -0.8  # the femur lies posterior (-x_P) of the patella's articular face
+    nm, nl = (np.array(f.normal) for f in geometry.facets)
+    assert nm[2] < 0 < nl[2]  # medial facet faces medially, lateral facet laterally
+
+
+def test_patellar_ligament_and_stabilizer_lengths_are_consistent(geometry):
+    offset = np.array([0.053, 0.005, 0.004])  # lenhart2015.osim pf_r default, patella origin in F at q = 0
+    lig = geometry.patellar_ligament
+    L0 = np.linalg.norm(np.array(lig.patella_point_m) + offset - np.array(lig.tibia_point_m))
+    assert lig.length_zero_pose_m == pytest.approx(L0, rel=1e-12)
+    assert abs(lig.slack_length_mean_m - L0) < 0.001  # the strands are near slack at q = 0
+    for s in geometry.stabilizers:
+        L = np.linalg.norm(np.array(s.patella_point_m) + offset - np.array(s.femur_point_m))
+        assert s.reference_length_m == pytest.approx(L, rel=1e-12)
+        assert s.slack_length_m * (1 + s.reference_strain) == pytest.approx(L)
+        side = -1 if s.name == "mPFL" else 1
+        assert side * s.femur_point_m[2] > 0.03  # on the epicondyle of its side
+
+
+# ---------------------------------------------------------------------------------- contact
+def test_contact_conditions_hold_at_the_returned_points(geometry, kinematics, track, rng):
+    contact = PatellofemoralContact(geometry)
+    for q, _ in track[1::3]:
+        q = q + np.concatenate([np.zeros(6), rng.normal(0, [0.001, 0.001, 0.001, 0.01, 0.01, 0.01])])
+        cs = contact.evaluate(kinematics.compute(q), derivatives=False)
+        for i, s in enumerate(geometry.grooves):
+            x, n = cs.groove_points[i], cs.normals[i]
+            assert s.value(x) == pytest.approx(0.0, abs=1e-14)
+            gn = s.gradient(x) / np.linalg.norm(s.gradient(x))
+            np.testing.assert_allclose(gn, -n, atol=1e-11)  # outward groove normal = -n: t_a . n_b = 0
+            _, xu, _ = s.point_derivatives(*cs.surface_coordinates[i])
+            np.testing.assert_allclose(n @ xu / np.linalg.norm(xu, axis=0), 0.0, atol=1e-11)
+            d = cs.groove_points[i] - cs.facet_points[i]  # R_ab along the normal: t_a . R_ab = 0
+            np.testing.assert_allclose(d @ xu, 0.0, atol=1e-14)
+            assert d @ n == pytest.approx(cs.gap[i], abs=1e-15)
+        # the facet point lies on the facet plane
+        st = kinematics.compute(q)
+        p = st.patella.points_to_world(contact.facet_points_body)
+        np.testing.assert_allclose(np.einsum("ij,ij->i", cs.facet_points - p, cs.normals), 0.0, atol=1e-15)
+
+
+def test_cold_start_and_warm_start_agree(geometry, kinematics, track):
+    q, _ = track[6]
+    st = kinematics.compute(q)
+    warm = PatellofemoralContact(geometry)
+    for qq, _ in track[:7]:
+        warm.evaluate(kinematics.compute(qq), derivatives=False)
+    a = warm.evaluate(st, derivatives=False)
+    b = PatellofemoralContact(geometry).evaluate(st, derivatives=False)
+    np.testing.assert_allclose(a.groove_points, b.groove_points, atol=1e-12)
+
+
+@pytest.mark.parametrize("index", [1, 5, 9, 12])
+def test_gap_derivatives_match_finite_differences(geometry, kinematics, track, index):
+    q0, _ = track[index]
+    q = q0 + np.array([0, 0, 0, 0, 0, 0, 0.0005, -0.0003, 0.0004, 0.01, -0.02, 0.015])
+    contact = PatellofemoralContact(geometry)
+    cs = contact.evaluate(kinematics.compute(q))
+    gap = lambda v: contact.evaluate(kinematics.compute(v), derivatives=False).gap
+    dg = lambda v: contact.evaluate(kinematics.compute(v)).dgap_dq
+    np.testing.assert_allclose(cs.dgap_dq, _fd(gap, q, 1e-6), rtol=1e-6, atol=1e-9)
+    d2 = _fd(dg, q, 1e-6)
+    scale = np.abs(d2).max()
+    np.testing.assert_allclose(cs.d2gap_dq2, d2, atol=1e-6 * scale)
+    np.testing.assert_allclose(cs.d2gap_dq2, cs.d2gap_dq2.transpose(0, 2, 1), atol=1e-10 * scale)
+    assert np.all(cs.dgap_dq[:, :6] == 0)  # the gap does not depend on the tibia
+    dx = lambda v: contact.evaluate(kinematics.compute(v), derivatives=False).groove_points
+    np.testing.assert_allclose(cs.dgroove_points_dq, _fd(dx, q, 1e-6), atol=1e-6)
+
+
+def test_normal_force_generalized_force_is_lambda_dg_dq(geometry, kinematics, track):
+    """Virtual work: -lambda n at the contact point on the patella gives J^T f = lambda dg/dq."""
+    contact = PatellofemoralContact(geometry)
+    lam = np.array([830.0, 1270.0])
+    for q, _ in track[::4]:
+        st = kinematics.compute(q)
+        cs = contact.evaluate(st)
+        for pts in (cs.groove_points, cs.facet_points):
+            f = -lam[:, None] * cs.normals
+            tau, _ = wrench_generalized_force(st.patella, pts, f)
+            np.testing.assert_allclose(tau, lam @ cs.dgap_dq, atol=1e-9 * np.abs(tau).max())
+            # the same through the point Jacobians of the facet points (J^T f point by point)
+            Jp = point_jacobians(pts, st.patella.jacobian)
+            np.testing.assert_allclose(np.einsum("mik,mi->k", Jp, f), tau, atol=1e-9 * np.abs(tau).max())
+
+
+def test_penetration_is_negative_gap(geometry, kinematics, track):
+    q, cs0 = track[4]
+    contact = PatellofemoralContact(geometry)
+    # translate the patella 1 mm toward the femur (along the mean facet normal, patella -> femur)
+    m = cs0.normals.mean(0)
+    m /= np.linalg.norm(m)
+    q1 = q.copy()
+    q1[6:9] += 0.001 * m
+    cs = contact.evaluate(kinematics.compute(q1), derivatives=False)
+    np.testing.assert_allclose(cs.gap, -0.001 * (cs0.normals @ m), atol=2e-5)  # first order: dg = -n . dt
+    assert np.all(cs.gap < 0)
+
+
+# ---------------------------------------------------------------------------------- coverage
+def test_fit_covers_the_track_from_0_to_120_degrees(geometry, kinematics, track):
+    """Along a plausible track (patellar flexion 0.7 x knee flexion, 5.7 deg lateral tilt,
+    inextensible patellar ligament) both facets find contact inside the fitted domain."""
+    lig = geometry.patellar_ligament
+    theta_prev = np.full(2, -np.inf)
+    for (q, cs), phi in zip(track, np.arange(0, 121, 10)):
+        assert np.all(cs.within_fit), phi
+        np.testing.assert_allclose(cs.gap, 0.0, atol=1e-12)
+        if phi >= 10:
+            assert np.all(cs.convex), (phi, cs.curvatures)
+        assert np.all(cs.surface_coordinates[:, 0] > theta_prev)  # the contact moves distally
+        theta_prev = cs.surface_coordinates[:, 0]
+        st = kinematics.compute(q)
+        apex = st.patella.points_to_world(np.array([lig.patella_point_m]))[0]
+        tub = st.tibia.points_to_world(np.array([lig.tibia_point_m]))[0]
+        assert np.linalg.norm(apex - tub) == pytest.approx(lig.length_zero_pose_m, abs=1e-9)
+        # the patella stays in front of / below the femur, within 60 mm of the flexion axis
+        assert 0.025 < np.linalg.norm(q[6:8]) < 0.06
+        assert abs(q[8]) < 0.01  # mediolateral shift of the patella below 10 mm
+        # medial contact on the medial side of the lateral one
+        assert cs.groove_points[0, 2] < cs.groove_points[1, 2]
+    # at full extension the seated patella lies within 2 mm of Lenhart's default placement
+    assert np.linalg.norm(track[0][0][6:9] - [0.053, 0.005, 0.004]) < 0.002
+
+
+def test_missing_contact_raises_contact_error(geometry, kinematics):
+    """Without lateral tilt the medial facet (32 deg) is steeper than the medial trochlear wall."""
+    q = np.zeros(NQ)
+    q[6:9] = [0.053, 0.005, 0.004]
+    with pytest.raises(ContactError, match="medial"):
+        PatellofemoralContact(geometry).evaluate(kinematics.compute(q))
+
+
+# ---------------------------------------------------------------------------------- loader
+def _set(text, section, key, value):
+    """Replace ``key = ...`` inside ``[section]`` of a TOML text."""
+    out, inside = [], False
+    for line in text.splitlines():
+        if line.startswith("["):
+            inside = line.split("]")[0] == f"[{section}"
+        if inside and line.startswith(f"{key} ="):
+            line = f"{key} = {value}"
+        out.append(line)
+    return "\n".join(out) + "\n"
+
+
+def _write(tmp_path, text):
+    p = tmp_path / "pf.toml"
+    p.write_text(text)
+    return p
+
+
+@pytest.mark.parametrize("edit, field", [
+    (lambda t: re.sub(r"\nstiffness = 900.0", "\n", t, count=1), "stabilizers.mPFL.stiffness"),
+    (lambda t: t.replace("[patellar_ligament]", "[patellar_ligament]\ncolour = 1.0"), "patellar_ligament.colour"),
+    (lambda t: re.sub(r"\nz_scale_m = [^\n]*", "\nz_scale_m = nan", t, count=1), "groove.medial.z_scale_m"),
+    (lambda t: _set(t, "facets.lateral", "normal", "[0.0, 1.0]"), "facets.lateral.normal"),
+    (lambda t: _set(t, "facets.medial", "normal", "[-1.0, 0.1, 0.0]"), "facets.medial.normal"),
+    (lambda t: _set(t, "groove.lateral", "theta_range_rad", "[1.0, 0.5]"), "groove.lateral.theta_range_rad"),
+    (lambda t: _set(t, "patellar_ligament", "length_zero_pose_m", "inf"), "patellar_ligament.length_zero_pose_m"),
+    (lambda t: re.sub(r"\ncoefficients_m = \[", "\ncoefficients_m = [1.0, ", t, count=1), "groove.medial.coefficients_m"),
+])
+def test_bad_file_raises_parameter_error_naming_field_and_file(tmp_path, edit, field):
+    text = default_patellofemoral_path().read_text()
+    bad = edit(text)
+    assert bad != text
+    p = _write(tmp_path, bad)
+    with pytest.raises(ParameterError) as err:
+        load_patellofemoral(p)
+    assert field in str(err.value) and str(p) in str(err.value)
+
+
+def test_packaged_file_has_its_sources():
+    text = default_patellofemoral_path().read_text()
+    assert "fit_patellofemoral.py" in text and "Lenhart" in text and "Apache-2.0" in text
