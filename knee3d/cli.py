@@ -201,6 +201,42 @@ def cmd_reproduce(args) -> int:
     return _summary(conv, np.concatenate([angles, angles]), paths)
 
 
+def cmd_calibrate_muscles(args) -> int:
+    from .experiments.isometric import default_torque_targets_path, load_torque_targets
+    from .experiments.muscle_calibration import (calibrate_muscles, muscle_calibration_report,
+                                                 write_calibrated_muscles)
+    from .experiments.passive import check_flexion_angles
+    from .muscle_parameters import default_muscle_file, load_muscle_set
+    from .outputs.plots import plot_muscle_calibration
+    from .parameters import load_parameters
+    from .patellofemoral import load_patellofemoral
+    angles = check_flexion_angles(parse_angles(args.angles))
+    data = args.targets or default_torque_targets_path()
+    targets = load_torque_targets(data)
+    start = args.muscles or default_muscle_file()
+    params, muscles, pf = load_parameters(args.params), load_muscle_set(start), load_patellofemoral(args.patellofemoral)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    bar = None
+    try:
+        from tqdm import tqdm
+        bar = tqdm(desc="calibrating muscles (sweep pairs)", unit="eval", file=sys.stderr, disable=None)
+    except ImportError:  # pragma: no cover
+        pass
+    res = calibrate_muscles(params, muscles, pf, targets, angles, max_evaluations=args.max_evaluations,
+                            progress=(lambda n: bar.update(1)) if bar is not None else None)
+    if bar is not None:
+        bar.close()
+    write_calibrated_muscles(res, start, out, Path(data).name)
+    report = out.with_suffix(".report.md")
+    report.write_text(muscle_calibration_report(res, out.name, Path(data).name))
+    plot_muscle_calibration(res, out.with_suffix(".report.png"))
+    print(f"wrote {out}, {report} and {out.with_suffix('.report.png')}")
+    print(f"normalized RMS torque error: {res.rms_normalized(res.before):.3f} -> {res.rms_normalized(res.after):.3f}; "
+          f"{res.message}")
+    return 0 if res.success else EXIT_NOT_CONVERGED
+
+
 def _summary(converged, angles, paths) -> int:
     n_ok = int(np.sum(converged))
     for p in paths:
@@ -258,6 +294,14 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--targets", default=None, help="torque targets CSV (default: the packaged human data)")
     isometric_common(sp)
     sp.set_defaults(func=cmd_reproduce)
+
+    sp = sub.add_parser("calibrate-muscles", help="fit muscle force scales and tendon slack lengths to torque data")
+    sp.add_argument("--out", required=True, help="muscle TOML to write (plus .report.md and .report.png)")
+    sp.add_argument("--angles", default="0:90:10", help="sweep angles of the fit, deg (default 0:90:10)")
+    sp.add_argument("--targets", default=None, help="torque targets CSV (default: the packaged human data)")
+    sp.add_argument("--max-evaluations", type=int, default=120, help="limit on sweep-pair evaluations")
+    isometric_common(sp)
+    sp.set_defaults(func=cmd_calibrate_muscles)
 
     sp = sub.add_parser("calibrate-ligaments", help="fit ligament reference strains to laxity data")
     sp.add_argument("--params", default=None, help="starting parameter file (default: the packaged uncalibrated base)")

@@ -302,19 +302,26 @@ SLACK_FORCE_N = 1e-6  # = the force tolerance: a quadriceps head below it is sla
 
 
 def quadriceps_slack(knee, z, flexion_rad, activation, tol_N: float = SLACK_FORCE_N):
-    """(True, q) when every quadriceps head carries less than ``tol_N`` (the equilibrium force
-    tolerance) with the patella seated in the groove (both facets touching, patellar ligament at
-    its length) at the tibial pose of z; q is that seated configuration."""
+    """(True, q) when an admissible unloaded patellar pose exists at the tibial pose of z: every
+    quadriceps head below ``tol_N`` (the force tolerance) and the patellar ligament not stretched,
+    with the patella seated in the groove (both facets touching, ligament at its length) or, where
+    seating fails, at the patellar pose of z. q is that configuration."""
     from .patellofemoral import seat_patella
     q = knee.q_from_z(z, flexion_rad)
     try:
         q, _ = seat_patella(knee.pf, knee.kinematics, q, flexion_ratio=q[9] / q[3] if q[3] > 1e-6 else 0.7,
                             ligament_length_m=knee.pl_length)
-        paths = knee.paths.evaluate(knee.kinematics.compute(q, False), second_order=False)
-        F = knee.hill.solve(paths.length, activation).tendon_force
+    except ContactError:
+        q = knee.q_from_z(z, flexion_rad)
+    try:
+        kin = knee.kinematics.compute(q, False)
+        F = knee.hill.solve(knee.paths.evaluate(kin, second_order=False).length, activation).tendon_force
     except (ContactError, MuscleSolveError):
         return False, None
-    return bool(np.all(F[knee._ext] < tol_N)), q
+    xt = kin.tibia.points_to_world(knee.tuberosity[None])[0]
+    xa = kin.patella.points_to_world(knee.apex[None])[0]
+    not_stretched = np.linalg.norm(xt - xa) <= knee.pl_length + GAP_TOL_M
+    return bool(np.all(F[knee._ext] < tol_N) and not_stretched), q
 
 
 def _solve_unloaded(knee, task, flexion_rad, z, activation, options):
@@ -353,24 +360,38 @@ def solve_isometric(knee: IsometricKnee, task: IsometricTask, flexion_rad: float
     z0 = np.asarray(z0, float)
     if activation is None:
         q0 = knee.q_from_z(z0, flexion_rad)
-        ma = -knee.paths.evaluate(knee.kinematics.compute(q0), second_order=False).jacobian[:, FLEXION]
+        try:
+            ma = -knee.paths.evaluate(knee.kinematics.compute(q0), second_order=False).jacobian[:, FLEXION]
+        except MuscleSolveError as exc:
+            raise Knee3dError(f"cannot classify agonists at the start pose: {exc}") from exc
         activation = knee.activation(task, ma)
     unloaded = False
-    slack = quadriceps_slack(knee, z0, flexion_rad, activation)
-    if slack[0]:
-        z_u, o = _solve_unloaded(knee, task, flexion_rad, z0, activation, options)
-        again = quadriceps_slack(knee, z_u, flexion_rad, activation) if o.status == "converged" else (False, None)
-        if again[0]:
-            z_u[5:11] = again[1][6:12]  # reported at the seated pose
-            r = np.zeros(N_UNKNOWNS)
-            r[:6] = o.r
-            out = type(o)(z_u, r, o.state, "converged", "converged (quadriceps slack: patella unloaded)", o.log,
-                          o.condition)
-            unloaded = True
-    if not unloaded:
+    passive_quads = not np.any(activation[knee._ext])  # only passive quadriceps can be slack
+
+    def try_unloaded(z_start):
+        z_u, o = _solve_unloaded(knee, task, flexion_rad, z_start, activation, options)
+        if o.status != "converged":
+            return None
+        again = quadriceps_slack(knee, z_u, flexion_rad, activation)
+        if not again[0]:
+            return None
+        z_u[5:11] = again[1][6:12]  # reported at the seated pose
+        r = np.zeros(N_UNKNOWNS)
+        r[:6] = o.r
+        return type(o)(z_u, r, o.state, "converged", "converged (quadriceps slack: patella unloaded)", o.log,
+                       o.condition)
+
+    out = None
+    if passive_quads and quadriceps_slack(knee, z0, flexion_rad, activation)[0]:
+        out = try_unloaded(z0)
+    if out is None:
         out = newton_solve(lambda z: knee.evaluate(z, flexion_rad, activation), z0, knee.scale,
                            lambda r: knee.converged(r, options), lambda dz: knee.limit(dz, options), options,
                            recoverable=(ContactError, MuscleSolveError))
+        if out.status != "converged" and passive_quads:
+            alt = try_unloaded(z0)
+            out = alt if alt is not None else out
+    unloaded = out.message.startswith("converged (quadriceps slack")
     r = out.r
     state = None
     torque = float("nan")

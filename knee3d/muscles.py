@@ -345,6 +345,12 @@ def _chart_matrix(k, dims):
     return D
 
 
+# Near the straight/wrapped transition the vertex problem is nearly singular and Newton stalls at
+# round-off; a stalled point with |dF/dth| below this (m per rad: the length error is ~g^2/H, far
+# below 1e-12 m) and a positive definite Hessian is accepted.
+_G_ACCEPT_STALLED = 1e-6
+
+
 def _ellipsoid_newton(th, p1, p2, D, W, N, max_iter=12, step_tol=2e-8, g_accept=1e-8):
     """Pure Newton on dF/dth = 0 for a batch (all unconverged problems step together).
 
@@ -472,10 +478,12 @@ def _ellipsoid_solve(P1, P2, dims, N, warms):
             ti, mi, Hi, oki = _ellipsoid_newton(t[None], P1[sl], P2[sl], D[sl], W[sl], N, max_iter=30)
             if oki[0]:
                 break
+            if np.max(np.abs(mi["g"])) < _G_ACCEPT_STALLED and np.linalg.eigvalsh(Hi[0])[0] > 0.0:
+                break  # Newton stalled at round-off near the transition: same acceptance rule
             # nearly singular H (near the straight/wrapped transition): accept the damped solver's
             # point as the old solver did, if |dF/dth| < 1e-7 and H is positive definite there
             md = _ellipsoid_model(t[None], P1[sl], P2[sl], D[sl], W[sl], N)
-            if np.max(np.abs(md["g"])) < 1e-7 and np.linalg.eigvalsh(md["H"][0])[0] > 0.0:
+            if np.max(np.abs(md["g"])) < _G_ACCEPT_STALLED and np.linalg.eigvalsh(md["H"][0])[0] > 0.0:
                 ti, Hi = t[None], md["H"]
                 mi = _ellipsoid_model(ti, P1[sl], P2[sl], D[sl], W[sl], N, need_hess=False)
                 break
@@ -705,13 +713,22 @@ def active_force_length(l_norm, width):
     return f, -2.0 * (l_norm - 1.0) / width * f
 
 
-def passive_force_length(l_norm, shape, strain_at_one):
-    """Thelen (2003) passive exponential f_PE = (exp(k (l-1)/eps0) - 1)/(exp(k) - 1), l > 1; derivative."""
-    z = np.maximum(l_norm - 1.0, 0.0)
+PASSIVE_ONSET_BLEND = 0.005  # half-width (in l/l0) of the C1 blend at the passive curve's onset
+
+
+def passive_force_length(l_norm, shape, strain_at_one, blend=PASSIVE_ONSET_BLEND):
+    """Thelen (2003) passive exponential f_PE = (exp(k z/eps0) - 1)/(exp(k) - 1) with z = l - 1 > 0;
+    and its derivative. The slope jump of that curve at l = 1 (z = 0) stalls Newton's method at
+    passive muscles sitting there, so z is replaced by the C1 blend z = (l - 1 + b)^2 / (4 b) for
+    |l - 1| < b (b = 0.005; 0 below, l - 1 above): a change of at most 2e-5 F0 in force."""
+    d = l_norm - 1.0
+    b = blend
+    z = np.where(d >= b, d, np.where(d <= -b, 0.0, (d + b) ** 2 / (4 * b)))
+    dz = np.where(d >= b, 1.0, np.where(d <= -b, 0.0, (d + b) / (2 * b)))
     ex = np.exp(shape * z / strain_at_one)
     den = np.expm1(shape)
     f = (ex - 1.0) / den
-    df = np.where(l_norm > 1.0, shape / strain_at_one * ex / den, 0.0)
+    df = shape / strain_at_one * ex / den * dz
     return f, df
 
 

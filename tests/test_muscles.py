@@ -253,10 +253,27 @@ def _direct_balance(ms, F_T, L, a):
         lm = math.hypot(w, Lm - lt)
         ln = lm / m.optimal_fiber_length
         fl = math.exp(-(ln - 1) ** 2 / h.active_force_length_width)
-        fp = ((math.exp(h.passive_force_shape * (ln - 1) / h.passive_strain_at_one_norm_force) - 1)
-              / (math.exp(h.passive_force_shape) - 1)) if ln > 1 else 0.0
+        b = 0.005  # the documented C1 blend of the passive onset over |l/l0 - 1| < b
+        d = ln - 1
+        z = d if d >= b else (0.0 if d <= -b else (d + b) ** 2 / (4 * b))
+        fp = (math.exp(h.passive_force_shape * z / h.passive_strain_at_one_norm_force) - 1) / (
+            math.exp(h.passive_force_shape) - 1)
         out.append(F - m.max_isometric_force * (am * fl + fp) * (Lm - lt) / lm)
     return np.array(out)
+
+
+def test_passive_onset_blend_is_c1_and_small():
+    from knee3d.muscles import PASSIVE_ONSET_BLEND as b, passive_force_length
+    k, e0 = 5.0, 0.6
+    for l in (1 - b, 1 + b):
+        lo, dlo = passive_force_length(l - 1e-9, k, e0)
+        hi, dhi = passive_force_length(l + 1e-9, k, e0)
+        np.testing.assert_allclose([lo, dlo], [hi, dhi], atol=1e-7)
+    # departure from the unblended Thelen curve is at most its slope at onset times b/4
+    l = np.linspace(0.98, 1.02, 401)
+    thelen = np.where(l > 1, np.expm1(k * (l - 1) / e0) / np.expm1(k), 0.0)
+    f, _ = passive_force_length(l, k, e0)
+    assert np.abs(f - thelen).max() <= (k / e0 / np.expm1(k)) * b / 4 * 1.01
 
 
 @pytest.mark.parametrize("a_val", [0.0, 0.3, 1.0])

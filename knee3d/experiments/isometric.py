@@ -88,27 +88,34 @@ def solve_first_angle(knee: IsometricKnee, task: IsometricTask, flexion_rad: flo
     return res
 
 
+START_DEG = 45.0  # sweeps start mid-range, where both tasks load the patella, and continue outward
+
+
 def isometric_sweep(knee: IsometricKnee, task: IsometricTask, flexion_deg, options: SolverOptions = SolverOptions(),
-                    progress: Callable | None = None) -> IsometricSweep:
-    """Solve ``task`` at every angle (deg, within [0, 100]) by continuation."""
+                    progress: Callable | None = None, start_deg: float = START_DEG) -> IsometricSweep:
+    """Solve ``task`` at every angle (deg, within [0, 100]) by continuation: first the angle nearest
+    ``start_deg`` (activation continuation), then outward in both directions."""
     angles = check_flexion_angles(flexion_deg)
     if angles.max() > MAX_FLEXION_DEG:
         from ..errors import Knee3dError
         raise Knee3dError(f"isometric sweeps cover 0-{MAX_FLEXION_DEG:g} deg (the fitted patellar track); "
                           f"got {angles.max():g} deg")
-    results = []
-    history = []  # (angle_rad, z) of converged solutions, newest last
-    for a in angles:
-        rad = np.radians(a)
-        if not history:
-            res = solve_first_angle(knee, task, rad, options)
-        else:
-            res = _continue(knee, task, history, rad, options)
-        if res.converged:
-            history.append((rad, res.z.copy()))
-        results.append(res)
-        if progress:
-            progress(1)
+    results = [None] * len(angles)
+    i0 = int(np.argmin(np.abs(angles - start_deg)))
+    first = solve_first_angle(knee, task, np.radians(angles[i0]), options)
+    results[i0] = first
+    if progress:
+        progress(1)
+    for order in (range(i0 + 1, len(angles)), range(i0 - 1, -1, -1)):
+        history = [(first.flexion_rad, first.z.copy())] if first.converged else []
+        for i in order:
+            rad = np.radians(angles[i])
+            res = _continue(knee, task, history, rad, options) if history else solve_first_angle(knee, task, rad, options)
+            if res.converged:
+                history.append((rad, res.z.copy()))
+            results[i] = res
+            if progress:
+                progress(1)
     return IsometricSweep(task, angles, results, knee)
 
 
@@ -121,7 +128,7 @@ def _predict(history, rad):
     return z1.copy()
 
 
-def _continue(knee, task, history, rad, options, max_halvings=4):
+def _continue(knee, task, history, rad, options, max_halvings=3):
     """From the last converged angle to ``rad`` in steps that halve on failure."""
     local = list(history[-2:])
     target = rad
@@ -133,9 +140,10 @@ def _continue(knee, task, history, rad, options, max_halvings=4):
         if (step > 0 and a > target) or (step < 0 and a < target):
             a = target
         z0 = _predict(local, a)
-        res = solve_isometric(knee, task, a, z0, options=options)
+        act = _activation(knee, task, local[-1][1], local[-1][0])  # agonists from the last solution
+        res = solve_isometric(knee, task, a, z0, activation=act, options=options)
         if not res.converged:
-            res = solve_isometric(knee, task, a, local[-1][1], options=options)
+            res = solve_isometric(knee, task, a, local[-1][1], activation=act, options=options)
         if res.converged:
             local.append((a, res.z.copy()))
             if abs(a - target) < 1e-12:

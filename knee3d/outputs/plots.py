@@ -177,3 +177,25 @@ def plot_sweep_forces(tables: dict, path):
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return Path(path)
+
+
+def plot_muscle_calibration(res, path):
+    """Torque-angle curves before and after the muscle calibration, against the human data."""
+    plt = _pyplot()
+    fig, axs = plt.subplots(1, 2, figsize=(11, 4.2))
+    for ax, task in zip(axs, ("extension", "flexion")):
+        t = res.targets[task]
+        ax.fill_between(t["flexion_deg"], t["mean"] - t["sd"], t["mean"] + t["sd"], color="0.85",
+                        label="human mean +- 1 SD")
+        ax.plot(t["flexion_deg"], t["mean"], "k--", lw=1)
+        ax.plot(res.angles, res.before[task], "o--", color="C1", label="start (Lenhart 2015)")
+        ax.plot(res.angles, res.after[task], "o-", color="C0", label="calibrated")
+        ax.set_title(f"maximum isometric {task}")
+        ax.set_xlabel("flexion (deg)")
+        ax.set_ylabel("torque (N m)")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return Path(path)

@@ -1,0 +1,83 @@
+"""The isometric equilibrium (tibia + massless patella + muscles + pad): exact Jacobian, a converged
+maximum extension with its patellar equilibrium and contact complementarity."""
+
+import numpy as np
+import pytest
+
+from knee3d.experiments.isometric import _activation, _force_guess, _start, solve_first_angle
+from knee3d.isometric import FLEXION, IsometricKnee, IsometricTask, N_UNKNOWNS
+from knee3d.muscle_parameters import load_muscle_set
+from knee3d.patellofemoral import load_patellofemoral
+from conftest import central_difference
+
+
+@pytest.fixture(scope="module")
+def iknee(params):
+    return IsometricKnee(params, load_muscle_set(), load_patellofemoral())
+
+
+@pytest.fixture(scope="module")
+def extension45(iknee):
+    return solve_first_angle(iknee, IsometricTask("extension"), np.radians(45.0))
+
+
+def test_jacobian_matches_finite_differences(iknee):
+    task = IsometricTask("extension")
+    phi = np.radians(45.0)
+    z = _start(iknee, task, phi)
+    act = 0.2 * _activation(iknee, task, z, phi)
+    z = _force_guess(iknee, z, phi, act)
+    _, J, _ = iknee.evaluate(z, phi, act)
+    fd = central_difference(lambda y: iknee.evaluate(y, phi, act, derivatives=False)[0], z, 1e-7)
+    scale = np.abs(fd).max(axis=1, keepdims=True) + 1e-9
+    assert np.all(np.abs(J - fd) / scale < 1e-5)
+
+
+def test_maximum_extension_converges_with_exact_patellar_equilibrium(iknee, extension45):
+    r = extension45
+    assert r.converged, r.message
+    assert r.tibia_force_residual_N <= 1e-6 and r.tibia_moment_residual_Nm <= 1e-7
+    assert r.patella_force_residual_N <= 1e-6 and r.patella_moment_residual_Nm <= 1e-7
+    assert r.length_residual_m <= 1e-9 and r.gap_residual_m <= 1e-9
+    st = r.state
+    # quadriceps fully active and loaded; the patellar ligament and the facets carry their force
+    assert np.all(st.activation[:4] == 1.0)
+    assert st.muscle_forces[:4].sum() > 1000.0
+    assert st.patellar_ligament_N > 500.0
+    assert np.all(st.pf_force >= 0.0) and st.pf_force.sum() > 500.0
+    # complementarity: a loaded facet touches, none penetrates
+    gap = st.patellofemoral.gap
+    assert np.all(gap > -1e-9)
+    assert np.all(np.abs(gap[st.pf_force > 1.0]) < 1e-9)
+    assert r.torque_Nm > 50.0 and st.pad_force_N < 0.0  # the pad holds the shank against extension
+
+
+def test_torque_is_the_weight_corrected_pad_moment(iknee, extension45):
+    """torque = moment of the pad force about the flexion coordinate + that of the limb's weight,
+    recomputed here from the pad point and the centre of mass by finite differences of position."""
+    r = extension45
+    st = r.state
+    q = r.q
+
+    def points(qq):
+        tib = iknee.kinematics.compute(qq, False).tibia
+        return (tib.points_to_world(iknee.pad_point_body[None])[0],
+                tib.points_to_world(np.asarray(iknee.params.shank.com_m)[None])[0])
+
+    e = np.zeros_like(q)
+    e[FLEXION] = 1e-7
+    (p1, c1), (p0, c0) = points(q + e), points(q - e)
+    dpad, dcom = (p1 - p0) / 2e-7, (c1 - c0) / 2e-7
+    f_pad = st.pad_force_N * st.pad_direction
+    f_grav = iknee.params.shank.mass_kg * iknee.gravity
+    expected = f_pad @ dpad + f_grav @ dcom
+    np.testing.assert_allclose(r.torque_Nm, expected, rtol=1e-6)
+
+
+def test_unknown_task_is_rejected():
+    from knee3d.errors import Knee3dError
+    with pytest.raises(Knee3dError, match="valid tasks"):
+        IsometricTask("squat")
+    with pytest.raises(Knee3dError, match="cocontraction"):
+        IsometricTask("flexion", cocontraction=2.0)
+    assert N_UNKNOWNS == 15
