@@ -206,14 +206,14 @@ def cmd_calibrate_muscles(args) -> int:
     from .experiments.muscle_calibration import (calibrate_muscles, muscle_calibration_report,
                                                  write_calibrated_muscles)
     from .experiments.passive import check_flexion_angles
-    from .muscle_parameters import default_muscle_file, load_muscle_set
+    from .muscle_parameters import base_muscle_file, load_muscle_set
     from .outputs.plots import plot_muscle_calibration
     from .parameters import load_parameters
     from .patellofemoral import load_patellofemoral
     angles = check_flexion_angles(parse_angles(args.angles))
     data = args.targets or default_torque_targets_path()
     targets = load_torque_targets(data)
-    start = args.muscles or default_muscle_file()
+    start = args.muscles or base_muscle_file()
     params, muscles, pf = load_parameters(args.params), load_muscle_set(start), load_patellofemoral(args.patellofemoral)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)

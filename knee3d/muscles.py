@@ -351,6 +351,12 @@ def _chart_matrix(k, dims):
 _G_ACCEPT_STALLED = 1e-6
 
 
+def _psd(H) -> bool:
+    """Positive semi-definite up to round-off (singular at the straight/wrapped transition)."""
+    w = np.linalg.eigvalsh(H)
+    return bool(w[0] > -1e-10 * np.abs(w).max())
+
+
 def _ellipsoid_newton(th, p1, p2, D, W, N, max_iter=12, step_tol=2e-8, g_accept=1e-8):
     """Pure Newton on dF/dth = 0 for a batch (all unconverged problems step together).
 
@@ -478,12 +484,12 @@ def _ellipsoid_solve(P1, P2, dims, N, warms):
             ti, mi, Hi, oki = _ellipsoid_newton(t[None], P1[sl], P2[sl], D[sl], W[sl], N, max_iter=30)
             if oki[0]:
                 break
-            if np.max(np.abs(mi["g"])) < _G_ACCEPT_STALLED and np.linalg.eigvalsh(Hi[0])[0] > 0.0:
+            if np.max(np.abs(mi["g"])) < _G_ACCEPT_STALLED and _psd(Hi[0]):
                 break  # Newton stalled at round-off near the transition: same acceptance rule
             # nearly singular H (near the straight/wrapped transition): accept the damped solver's
             # point as the old solver did, if |dF/dth| < 1e-7 and H is positive definite there
             md = _ellipsoid_model(t[None], P1[sl], P2[sl], D[sl], W[sl], N)
-            if np.max(np.abs(md["g"])) < _G_ACCEPT_STALLED and np.linalg.eigvalsh(md["H"][0])[0] > 0.0:
+            if np.max(np.abs(md["g"])) < _G_ACCEPT_STALLED and _psd(md["H"][0]):
                 ti, Hi = t[None], md["H"]
                 mi = _ellipsoid_model(ti, P1[sl], P2[sl], D[sl], W[sl], N, need_hess=False)
                 break

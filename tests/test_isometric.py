@@ -81,3 +81,37 @@ def test_unknown_task_is_rejected():
     with pytest.raises(Knee3dError, match="cocontraction"):
         IsometricTask("flexion", cocontraction=2.0)
     assert N_UNKNOWNS == 15
+
+
+@pytest.mark.parametrize("task", ["extension", "flexion"])
+def test_sweep_converges_over_the_range(iknee, task):
+    from knee3d.experiments.isometric import isometric_sweep
+    angles = [0.0, 30.0, 60.0, 90.0]
+    sw = isometric_sweep(iknee, IsometricTask(task), angles)
+    for a, r in zip(angles, sw.results):
+        assert r.converged, (a, r.message)
+        assert r.tibia_force_residual_N <= 1e-6 and r.tibia_moment_residual_Nm <= 1e-7
+        assert r.torque_Nm > 20.0
+        if not r.patella_unloaded:
+            assert r.patella_force_residual_N <= 1e-6 and r.patella_moment_residual_Nm <= 1e-7
+        else:
+            # only a passive, slack quadriceps leaves the patella unloaded
+            assert task == "flexion" and np.all(r.state.muscle_forces[:4] < 1e-6)
+
+
+def test_sweep_command_writes_the_documented_columns(tmp_path):
+    import csv
+    from knee3d.cli import main
+    from knee3d.parameters import LIGAMENT_NAMES
+    assert main(["sweep", "--task", "extension", "--angles", "40:50:10", "--out", str(tmp_path)]) == 0
+    rows = list(csv.DictReader((tmp_path / "extension.csv").open()))
+    need = ["flexion_deg", "converged", "iterations", "residual_norm", "torque_Nm", "pad_force_N", "tibia_ap_mm",
+            "tibia_ml_mm", "tibia_pd_mm", "tibia_adduction_deg", "tibia_internal_rotation_deg", "quadriceps_N",
+            "tf_medial_N", "tf_lateral_N", "tf_total_N", "tf_medial_depth_mm", "tf_lateral_depth_mm", "pf_medial_N",
+            "pf_lateral_N", "pf_total_N", "patellar_ligament_N"]
+    need += [f"mus_{m}_N" for m in ("RF", "VMED", "VINT", "VLAT", "BFSH", "BFLH", "TEN", "MEM", "GASLAT", "GASMED",
+                                     "GRA", "SAR", "TFL")]
+    need += [f"lig_{n}_N" for n in LIGAMENT_NAMES] + [f"lig_{n}_strain" for n in LIGAMENT_NAMES]
+    for k in need:
+        assert k in rows[0], k
+    assert [r["converged"] for r in rows] == ["true", "true"]

@@ -1,9 +1,9 @@
-"""Regenerate knee3d/data/muscles.toml from the Lenhart et al. (2015) OpenSim model (dev tool).
+"""Regenerate knee3d/data/muscles-lenhart2015-base.toml from the Lenhart et al. (2015) OpenSim model (dev tool).
 
 Usage (from the repository root)::
 
     python docs/scripts/extract_lenhart_muscles.py \
-        [--osim /work/shared/data/opensim/lenhart2015.osim] [--out knee3d/data/muscles.toml]
+        [--osim /work/shared/data/opensim/lenhart2015.osim] [--out knee3d/data/muscles-lenhart2015-base.toml]
 
 Reads the .osim XML directly (no OpenSim install needed) and writes every number with its
 source. The knee3d package never reads the .osim file at run time; it ships the TOML only.
@@ -117,7 +117,7 @@ def fmt(v) -> str:
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--osim", default="/work/shared/data/opensim/lenhart2015.osim")
-    ap.add_argument("--out", default=str(Path(__file__).resolve().parents[2] / "knee3d/data/muscles.toml"))
+    ap.add_argument("--out", default=str(Path(__file__).resolve().parents[2] / "knee3d/data/muscles-lenhart2015-base.toml"))
     args = ap.parse_args(argv)
     model = Lenhart(Path(args.osim))
     total_mass = sum(float(b.find("mass").text) for b in model.root.iter("Body"))

@@ -18,6 +18,8 @@ import numpy as np
 from ..equilibrium import FREE, SolverOptions, TibialLoad, solve_equilibrium
 from ..isometric import FLEXION, IsometricKnee, IsometricResult, IsometricTask, solve_isometric
 from ..patellofemoral import seat_patella
+from ..errors import ContactError
+from ..muscles import MuscleSolveError
 from .passive import check_flexion_angles
 
 ACTIVATION_STEPS = (0.02, 0.05, 0.1, 0.2, 0.35, 0.55, 0.8, 1.0)
@@ -72,11 +74,20 @@ def _force_guess(knee, z, flexion_rad, activation):
     return z
 
 
+def _failed(task, flexion_rad, z, message) -> IsometricResult:
+    nan = float("nan")
+    return IsometricResult(task, float(flexion_rad), z, np.full(12, nan), False, "start_failed", message, 0,
+                           np.full(15, nan), nan, nan, nan, nan, nan, nan, nan, nan, nan)
+
+
 def solve_first_angle(knee: IsometricKnee, task: IsometricTask, flexion_rad: float,
                       options: SolverOptions = SolverOptions()) -> IsometricResult:
     """The first angle of a sweep: activation continuation from a passive start."""
-    z = _start(knee, task, flexion_rad)
-    act = _activation(knee, task, z, flexion_rad)
+    try:
+        z = _start(knee, task, flexion_rad)
+        act = _activation(knee, task, z, flexion_rad)
+    except (ContactError, MuscleSolveError) as exc:
+        return _failed(task, flexion_rad, np.full(15, np.nan), f"no start: {exc}")
     res = None
     for s in ACTIVATION_STEPS:
         z = _force_guess(knee, z, flexion_rad, act * s)
@@ -93,24 +104,28 @@ START_DEG = 45.0  # sweeps start mid-range, where both tasks load the patella, a
 
 def isometric_sweep(knee: IsometricKnee, task: IsometricTask, flexion_deg, options: SolverOptions = SolverOptions(),
                     progress: Callable | None = None, start_deg: float = START_DEG) -> IsometricSweep:
-    """Solve ``task`` at every angle (deg, within [0, 100]) by continuation: first the angle nearest
-    ``start_deg`` (activation continuation), then outward in both directions."""
+    """Solve ``task`` at every angle (deg, within [0, 100]) by continuation: first at ``start_deg``
+    (activation continuation; reported only if it is one of the angles), then outward in both
+    directions through the requested angles."""
     angles = check_flexion_angles(flexion_deg)
     if angles.max() > MAX_FLEXION_DEG:
         from ..errors import Knee3dError
         raise Knee3dError(f"isometric sweeps cover 0-{MAX_FLEXION_DEG:g} deg (the fitted patellar track); "
                           f"got {angles.max():g} deg")
     results = [None] * len(angles)
-    i0 = int(np.argmin(np.abs(angles - start_deg)))
-    first = solve_first_angle(knee, task, np.radians(angles[i0]), options)
-    results[i0] = first
-    if progress:
-        progress(1)
-    for order in (range(i0 + 1, len(angles)), range(i0 - 1, -1, -1)):
-        history = [(first.flexion_rad, first.z.copy())] if first.converged else []
+    seed = solve_first_angle(knee, task, np.radians(start_deg), options)
+    up = [i for i in np.argsort(angles) if angles[i] >= start_deg]
+    down = [i for i in np.argsort(angles)[::-1] if angles[i] < start_deg]
+    for order in (up, down):
+        history = [(seed.flexion_rad, seed.z.copy())] if seed.converged else []
         for i in order:
             rad = np.radians(angles[i])
-            res = _continue(knee, task, history, rad, options) if history else solve_first_angle(knee, task, rad, options)
+            if not history:
+                res = solve_first_angle(knee, task, rad, options)
+            elif abs(rad - history[-1][0]) < 1e-12:
+                res = seed
+            else:
+                res = _continue(knee, task, history, rad, options)
             if res.converged:
                 history.append((rad, res.z.copy()))
             results[i] = res
@@ -140,7 +155,10 @@ def _continue(knee, task, history, rad, options, max_halvings=3):
         if (step > 0 and a > target) or (step < 0 and a < target):
             a = target
         z0 = _predict(local, a)
-        act = _activation(knee, task, local[-1][1], local[-1][0])  # agonists from the last solution
+        try:
+            act = _activation(knee, task, local[-1][1], local[-1][0])  # agonists from the last solution
+        except (ContactError, MuscleSolveError) as exc:
+            return _failed(task, rad, z0, f"agonists not classified: {exc}")
         res = solve_isometric(knee, task, a, z0, activation=act, options=options)
         if not res.converged:
             res = solve_isometric(knee, task, a, local[-1][1], activation=act, options=options)

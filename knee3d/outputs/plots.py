@@ -124,6 +124,12 @@ def _col(rows, key):
     return np.array([float(r.get(key, np.nan)) if r.get(key, "") not in ("", None) else np.nan for r in rows])
 
 
+def _human_band(ax, t):
+    ax.fill_between(t["flexion_deg"], t["mean"] - t["sd"], t["mean"] + t["sd"], color="0.85",
+                    label="human mean +- 1 SD")
+    ax.plot(t["flexion_deg"], t["mean"], "k--", lw=1)
+
+
 def plot_torque(tables: dict, targets, path):
     """Torque-angle curves of the sweeps against the human mean +- 1 SD (Anderson et al. 2007)."""
     plt = _pyplot()
@@ -131,10 +137,7 @@ def plot_torque(tables: dict, targets, path):
     for ax, (task, rows) in zip(axs[0], tables.items()):
         f = _col(rows, "flexion_deg")
         ok = np.array([str(r["converged"]).lower() == "true" for r in rows])
-        t = targets[task]
-        ax.fill_between(t["flexion_deg"], t["mean"] - t["sd"], t["mean"] + t["sd"], color="0.85",
-                        label="human mean +- 1 SD")
-        ax.plot(t["flexion_deg"], t["mean"], "k--", lw=1)
+        _human_band(ax, targets[task])
         ax.plot(f[ok], _col(rows, "torque_Nm")[ok], "o-", color="C0", ms=3, label="knee3d")
         if (~ok).any():
             ax.plot(f[~ok], np.zeros((~ok).sum()), "x", color="C3", label="not converged")
@@ -184,10 +187,7 @@ def plot_muscle_calibration(res, path):
     plt = _pyplot()
     fig, axs = plt.subplots(1, 2, figsize=(11, 4.2))
     for ax, task in zip(axs, ("extension", "flexion")):
-        t = res.targets[task]
-        ax.fill_between(t["flexion_deg"], t["mean"] - t["sd"], t["mean"] + t["sd"], color="0.85",
-                        label="human mean +- 1 SD")
-        ax.plot(t["flexion_deg"], t["mean"], "k--", lw=1)
+        _human_band(ax, res.targets[task])
         ax.plot(res.angles, res.before[task], "o--", color="C1", label="start (Lenhart 2015)")
         ax.plot(res.angles, res.after[task], "o-", color="C0", label="calibrated")
         ax.set_title(f"maximum isometric {task}")

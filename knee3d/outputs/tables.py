@@ -29,6 +29,24 @@ def tibial_pose_columns(result: EquilibriumResult) -> dict:
     }
 
 
+def ligament_contact_columns(names, ligaments, contact) -> dict:
+    """lig_<bundle>_N/_strain and the tibiofemoral contact columns (forces, depths, areas, points)."""
+    row = {}
+    for n, T, e in zip(names, ligaments.tensions, ligaments.strains):
+        row[f"lig_{n}_N"] = T
+        row[f"lig_{n}_strain"] = e
+    for i, comp in enumerate(("medial", "lateral")):
+        row[f"tf_{comp}_N"] = contact.force[i]
+    row["tf_total_N"] = float(contact.force.sum())
+    for i, comp in enumerate(("medial", "lateral")):
+        row[f"tf_{comp}_depth_mm"] = 1e3 * contact.depth[i]
+        row[f"tf_{comp}_depth_ratio"] = contact.depth_ratio[i]
+        row[f"tf_{comp}_area_mm2"] = 1e6 * contact.area[i]
+        for axis, v in zip("xyz", contact.femur_points[i]):
+            row[f"tf_{comp}_point_{axis}_mm"] = 1e3 * v
+    return row
+
+
 def state_columns(knee: PassiveKnee, result: EquilibriumResult) -> dict:
     """Convergence, pose, ligament and contact columns of one solved state."""
     row = {
@@ -48,19 +66,7 @@ def state_columns(knee: PassiveKnee, result: EquilibriumResult) -> dict:
             row[f"lig_{n}_N"] = np.nan
             row[f"lig_{n}_strain"] = np.nan
         return row
-    for n, T, e in zip(names, st.ligaments.tensions, st.ligaments.strains):
-        row[f"lig_{n}_N"] = T
-        row[f"lig_{n}_strain"] = e
-    con = st.contact
-    for i, comp in enumerate(knee.contact.names):
-        row[f"tf_{comp}_N"] = con.force[i]
-    row["tf_total_N"] = float(con.force.sum())
-    for i, comp in enumerate(knee.contact.names):
-        row[f"tf_{comp}_depth_mm"] = 1e3 * con.depth[i]
-        row[f"tf_{comp}_depth_ratio"] = con.depth_ratio[i]
-        row[f"tf_{comp}_area_mm2"] = 1e6 * con.area[i]
-        for axis, v in zip("xyz", con.femur_points[i]):
-            row[f"tf_{comp}_point_{axis}_mm"] = 1e3 * v
+    row.update(ligament_contact_columns(names, st.ligaments, st.contact))
     row["flexion_moment_Nm"] = result.flexion_moment_Nm
     return row
 
@@ -120,19 +126,7 @@ def isometric_columns(knee, result) -> dict:
         row[f"mus_{n}_length_mm"] = 1e3 * L
         row[f"mus_{n}_flexion_moment_arm_mm"] = 1e3 * r
         row[f"mus_{n}_activation"] = a
-    for n, T, e in zip(knee.passive.ligaments.names, st.ligaments.tensions, st.ligaments.strains):
-        row[f"lig_{n}_N"] = T
-        row[f"lig_{n}_strain"] = e
-    con = st.contact
-    for i, comp in enumerate(("medial", "lateral")):
-        row[f"tf_{comp}_N"] = con.force[i]
-    row["tf_total_N"] = float(con.force.sum())
-    for i, comp in enumerate(("medial", "lateral")):
-        row[f"tf_{comp}_depth_mm"] = 1e3 * con.depth[i]
-        row[f"tf_{comp}_depth_ratio"] = con.depth_ratio[i]
-        row[f"tf_{comp}_area_mm2"] = 1e6 * con.area[i]
-        for axis, v in zip("xyz", con.femur_points[i]):
-            row[f"tf_{comp}_point_{axis}_mm"] = 1e3 * v
+    row.update(ligament_contact_columns(knee.passive.ligaments.names, st.ligaments, st.contact))
     for i, comp in enumerate(("medial", "lateral")):
         row[f"pf_{comp}_N"] = st.pf_force[i]
     row["pf_total_N"] = float(st.pf_force.sum())
