@@ -2,8 +2,8 @@
 
     python docs/scripts/make_figures.py
 
-Runs the six laxity tests (0-90 deg) and the passive path (0-120 deg) through the command line
-and copies the calibration figure next to them, into docs/figures/.
+Runs the six laxity tests (0-90 deg), the passive path (0-120 deg) and `knee3d reproduce` through
+the command line and copies the two calibration figures next to them, into docs/figures/.
 """
 
 import shutil
@@ -23,5 +23,9 @@ if __name__ == "__main__":
         shutil.copy(tmp / f"laxity-{test}.png", OUT / f"laxity-{test}.png")
     main(["passive", "--flexion", "0:120:5", "--out", str(tmp)])
     shutil.copy(tmp / "passive.png", OUT / "passive.png")
+    main(["reproduce", "--out", str(tmp)])
+    for name in ("torque-angle.png", "forces.png"):
+        shutil.copy(tmp / name, OUT / name)
+    shutil.copy(ROOT / "docs" / "calibration-attempt" / "muscles.report.png", OUT / "muscle-calibration.png")
     shutil.copy(ROOT / "knee3d" / "data" / "default.report.png", OUT / "calibration.png")
     shutil.rmtree(tmp)
