@@ -43,8 +43,15 @@ def _progress(total, desc):
         from tqdm import tqdm
     except ImportError:  # pragma: no cover
         return None, None
-    bar = tqdm(total=total, desc=desc, unit="angle", file=sys.stderr, disable=None, leave=False)
+    bar = tqdm(total=total, desc=desc, unit="angle" if total else "eval", file=sys.stderr, disable=None,
+               leave=False)
     return bar, bar.update
+
+
+def _counter(desc):
+    """An open-ended progress bar for calibrations (one tick per evaluation) and its callback."""
+    bar, _ = _progress(None, desc)
+    return bar, ((lambda n: bar.update(1)) if bar is not None else None)
 
 
 def _conditions(args):
@@ -123,18 +130,13 @@ def cmd_calibrate(args) -> int:
     everything = load_laxity_targets(data)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    bar = None
-    try:
-        from tqdm import tqdm
-        bar = tqdm(desc="calibrating (laxity-set evaluations)", unit="eval", file=sys.stderr, disable=None)
-    except ImportError:  # pragma: no cover
-        pass
+    bar, cb = _counter("calibrating (laxity-set evaluations)")
     if not (args.prior_sigma > 0 and args.prior_weight >= 0):
         raise Knee3dError("--prior-sigma must be > 0 and --prior-weight >= 0")
     res = calibrate_ligaments(params, targets, _conditions(args), fit_stiffness=args.fit_stiffness,
                               prior_sigma=args.prior_sigma, prior_weight=args.prior_weight,
                               max_evaluations=args.max_evaluations,
-                              progress=(lambda n: bar.update(1)) if bar is not None else None)
+                              progress=cb)
     if bar is not None:
         bar.close()
     save_parameters(res.params, out, calibrated_header(res, str(data)), calibrated_sources(res))
@@ -217,14 +219,9 @@ def cmd_calibrate_muscles(args) -> int:
     params, muscles, pf = load_parameters(args.params), load_muscle_set(start), load_patellofemoral(args.patellofemoral)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    bar = None
-    try:
-        from tqdm import tqdm
-        bar = tqdm(desc="calibrating muscles (sweep pairs)", unit="eval", file=sys.stderr, disable=None)
-    except ImportError:  # pragma: no cover
-        pass
+    bar, cb = _counter("calibrating muscles (sweep pairs)")
     res = calibrate_muscles(params, muscles, pf, targets, angles, max_evaluations=args.max_evaluations,
-                            progress=(lambda n: bar.update(1)) if bar is not None else None)
+                            progress=cb)
     if bar is not None:
         bar.close()
     write_calibrated_muscles(res, start, out, Path(data).name)

@@ -354,9 +354,8 @@ def solve_with_continuation(knee: PassiveKnee, flexion_rad: float, load: TibialL
     Each increment starts from the last converged pose. Returns the final solve (which says
     whether it converged; a failure names the load fraction reached).
     """
-    base = TibialLoad() if load == TibialLoad() else None
     res = solve_equilibrium(knee, flexion_rad, load, x0, gravity, options)
-    if res.converged or base is not None:
+    if res.converged or load == TibialLoad():
         return res
     # continuation from the unloaded pose
     start = solve_equilibrium(knee, flexion_rad, TibialLoad(compression_N=load.compression_N), x0, gravity, options)

@@ -281,7 +281,7 @@ class IsometricKnee:
         return t
 
     # ------------------------------------------------------------------------------------------
-    def converged(self, r, opts: SolverOptions, z=None) -> bool:
+    def converged(self, r, opts: SolverOptions) -> bool:
         ok = (np.all(np.abs(r[[0, 1, 2, 6, 7, 8]]) <= opts.force_tol_N)
               and np.all(np.abs(r[[3, 4, 5, 9, 10, 11]]) <= opts.moment_tol_Nm)
               and abs(r[14]) / KAPPA_LENGTH <= GAP_TOL_M)

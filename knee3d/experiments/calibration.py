@@ -144,7 +144,6 @@ def model_laxities(params: KneeParameters, targets, conditions=PassiveConditions
     angles = sorted({t.flexion_deg for t in targets})
     unloaded = passive_path(knee, angles, conditions, options)
     values = {}
-    failed = 0
     for test in LAXITY_TESTS:
         sel = [t for t in targets if t.test == test]
         for load in sorted({t.load for t in sel}):

@@ -124,6 +124,21 @@ def _col(rows, key):
     return np.array([float(r.get(key, np.nan)) if r.get(key, "") not in ("", None) else np.nan for r in rows])
 
 
+def _torque_axes(ax, task):
+    ax.set_title(f"maximum isometric {task}")
+    ax.set_xlabel("flexion (deg)")
+    ax.set_ylabel("knee torque (N m)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+
+
+def _save(plt, fig, path, dpi=120):
+    fig.tight_layout()
+    fig.savefig(path, dpi=dpi)
+    plt.close(fig)
+    return Path(path)
+
+
 def _human_band(ax, t):
     ax.fill_between(t["flexion_deg"], t["mean"] - t["sd"], t["mean"] + t["sd"], color="0.85",
                     label="human mean +- 1 SD")
@@ -141,15 +156,8 @@ def plot_torque(tables: dict, targets, path):
         ax.plot(f[ok], _col(rows, "torque_Nm")[ok], "o-", color="C0", ms=3, label="knee3d")
         if (~ok).any():
             ax.plot(f[~ok], np.zeros((~ok).sum()), "x", color="C3", label="not converged")
-        ax.set_title(f"maximum isometric {task}")
-        ax.set_xlabel("flexion (deg)")
-        ax.set_ylabel("knee torque (N m)")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return Path(path)
+        _torque_axes(ax, task)
+    return _save(plt, fig, path)
 
 
 def plot_sweep_forces(tables: dict, path):
@@ -190,12 +198,5 @@ def plot_muscle_calibration(res, path):
         _human_band(ax, res.targets[task])
         ax.plot(res.angles, res.before[task], "o--", color="C1", label="start (Lenhart 2015)")
         ax.plot(res.angles, res.after[task], "o-", color="C0", label="calibrated")
-        ax.set_title(f"maximum isometric {task}")
-        ax.set_xlabel("flexion (deg)")
-        ax.set_ylabel("torque (N m)")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return Path(path)
+        _torque_axes(ax, task)
+    return _save(plt, fig, path)

@@ -29,6 +29,16 @@ def tibial_pose_columns(result: EquilibriumResult) -> dict:
     }
 
 
+def _convergence_columns(result) -> dict:
+    return {
+        "flexion_deg": np.degrees(result.flexion_rad),
+        "converged": bool(result.converged),
+        "status": result.status,
+        "iterations": result.iterations,
+        "residual_norm": result.residual_norm,
+    }
+
+
 def ligament_contact_columns(names, ligaments, contact) -> dict:
     """lig_<bundle>_N/_strain and the tibiofemoral contact columns (forces, depths, areas, points)."""
     row = {}
@@ -49,15 +59,11 @@ def ligament_contact_columns(names, ligaments, contact) -> dict:
 
 def state_columns(knee: PassiveKnee, result: EquilibriumResult) -> dict:
     """Convergence, pose, ligament and contact columns of one solved state."""
-    row = {
-        "flexion_deg": np.degrees(result.flexion_rad),
-        "converged": bool(result.converged),
-        "status": result.status,
-        "iterations": result.iterations,
-        "residual_norm": result.residual_norm,
+    row = _convergence_columns(result)
+    row.update({
         "force_residual_N": result.force_residual_N,
         "moment_residual_Nm": result.moment_residual_Nm,
-    }
+    })
     row.update(tibial_pose_columns(result))
     st = result.state
     names = knee.ligaments.names
@@ -102,14 +108,8 @@ def read_csv(path: str | Path) -> list[dict]:
 def isometric_columns(knee, result) -> dict:
     """One row of an isometric sweep table (names as in the issue tracker and docs/isometric.md)."""
     from ..isometric import EXTENSORS
-    row = {
-        "flexion_deg": np.degrees(result.flexion_rad),
-        "converged": bool(result.converged),
-        "status": result.status,
-        "iterations": result.iterations,
-        "residual_norm": result.residual_norm,
-        "torque_Nm": result.torque_Nm,
-    }
+    row = _convergence_columns(result)
+    row["torque_Nm"] = result.torque_Nm
     st = result.state
     row["pad_force_N"] = (-result.task.sign * st.pad_force_N) if st is not None else np.nan
     row.update(tibial_pose_columns(result))
