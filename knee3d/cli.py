@@ -315,6 +315,10 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--preload", type=float, default=20.0, help="compressive preload, N (default 20)")
     sp.add_argument("--gravity", action="store_true", help="gravity on the shank during the laxity tests")
     sp.set_defaults(func=cmd_calibrate)
+
+    from . import cli_sensitivity, cli_view  # commands of their own modules: view, sensitivity
+    cli_view.register(sub)
+    cli_sensitivity.register(sub)
     return p
 
 

@@ -7,74 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..equilibrium import EquilibriumResult, PassiveKnee
-
-
-def tibial_pose_columns(result: EquilibriumResult) -> dict:
-    """Tibial translation of the origin resolved on the flexed clinical axes (mm) and angles (deg).
-
-    ap: along the floating axis Rz(-phi) x_F (anterior +); pd: along Rz(-phi) y_F (proximal +);
-    ml: along z_F (lateral +). Equal to the Grood & Suntay components at zero adduction.
-    """
-    q = result.q
-    phi = q[3]
-    c, s = np.cos(phi), np.sin(phi)
-    t = q[:3]
-    return {
-        "tibia_ap_mm": 1e3 * (c * t[0] - s * t[1]),
-        "tibia_pd_mm": 1e3 * (s * t[0] + c * t[1]),
-        "tibia_ml_mm": 1e3 * t[2],
-        "tibia_adduction_deg": np.degrees(q[4]),
-        "tibia_internal_rotation_deg": np.degrees(q[5]),
-    }
-
-
-def _convergence_columns(result) -> dict:
-    return {
-        "flexion_deg": np.degrees(result.flexion_rad),
-        "converged": bool(result.converged),
-        "status": result.status,
-        "iterations": result.iterations,
-        "residual_norm": result.residual_norm,
-    }
-
-
-def ligament_contact_columns(names, ligaments, contact) -> dict:
-    """lig_<bundle>_N/_strain and the tibiofemoral contact columns (forces, depths, areas, points)."""
-    row = {}
-    for n, T, e in zip(names, ligaments.tensions, ligaments.strains):
-        row[f"lig_{n}_N"] = T
-        row[f"lig_{n}_strain"] = e
-    for i, comp in enumerate(("medial", "lateral")):
-        row[f"tf_{comp}_N"] = contact.force[i]
-    row["tf_total_N"] = float(contact.force.sum())
-    for i, comp in enumerate(("medial", "lateral")):
-        row[f"tf_{comp}_depth_mm"] = 1e3 * contact.depth[i]
-        row[f"tf_{comp}_depth_ratio"] = contact.depth_ratio[i]
-        row[f"tf_{comp}_area_mm2"] = 1e6 * contact.area[i]
-        for axis, v in zip("xyz", contact.femur_points[i]):
-            row[f"tf_{comp}_point_{axis}_mm"] = 1e3 * v
-    return row
-
-
-def state_columns(knee: PassiveKnee, result: EquilibriumResult) -> dict:
-    """Convergence, pose, ligament and contact columns of one solved state."""
-    row = _convergence_columns(result)
-    row.update({
-        "force_residual_N": result.force_residual_N,
-        "moment_residual_Nm": result.moment_residual_Nm,
-    })
-    row.update(tibial_pose_columns(result))
-    st = result.state
-    names = knee.ligaments.names
-    if st is None:
-        for n in names:
-            row[f"lig_{n}_N"] = np.nan
-            row[f"lig_{n}_strain"] = np.nan
-        return row
-    row.update(ligament_contact_columns(names, st.ligaments, st.contact))
-    row["flexion_moment_Nm"] = result.flexion_moment_Nm
-    return row
+from ..experiments.columns import (isometric_columns, ligament_contact_columns, state_columns,  # noqa: F401
+                                   tibial_pose_columns)
 
 
 def _fmt(v):
@@ -103,43 +37,3 @@ def write_csv(rows: list[dict], path: str | Path) -> Path:
 def read_csv(path: str | Path) -> list[dict]:
     with Path(path).open() as fh:
         return list(csv.DictReader(fh))
-
-
-def isometric_columns(knee, result) -> dict:
-    """One row of an isometric sweep table (names as in the issue tracker and docs/isometric.md)."""
-    from ..isometric import EXTENSORS
-    row = _convergence_columns(result)
-    row["torque_Nm"] = result.torque_Nm
-    st = result.state
-    row["pad_force_N"] = (-result.task.sign * st.pad_force_N) if st is not None else np.nan
-    row.update(tibial_pose_columns(result))
-    for k in ("tibia_force_residual_N", "tibia_moment_residual_Nm", "patella_force_residual_N",
-              "patella_moment_residual_Nm", "gap_residual_m", "length_residual_m"):
-        row[k] = getattr(result, k)
-    names = knee.muscle_names
-    if st is None:
-        return row
-    for n, F in zip(names, st.muscle_forces):
-        row[f"mus_{n}_N"] = F
-    row["quadriceps_N"] = float(sum(F for n, F in zip(names, st.muscle_forces) if n in EXTENSORS))
-    for n, L, r, a in zip(names, st.muscle_lengths, st.muscle_moment_arms[:, 3], st.activation):
-        row[f"mus_{n}_length_mm"] = 1e3 * L
-        row[f"mus_{n}_flexion_moment_arm_mm"] = 1e3 * r
-        row[f"mus_{n}_activation"] = a
-    row.update(ligament_contact_columns(knee.passive.ligaments.names, st.ligaments, st.contact))
-    for i, comp in enumerate(("medial", "lateral")):
-        row[f"pf_{comp}_N"] = st.pf_force[i]
-    row["pf_total_N"] = float(st.pf_force.sum())
-    for i, comp in enumerate(("medial", "lateral")):
-        for axis, v in zip("xyz", st.patellofemoral.groove_points[i]):
-            row[f"pf_{comp}_point_{axis}_mm"] = 1e3 * v
-    row["patellar_ligament_N"] = st.patellar_ligament_N
-    for n, T in zip(knee.stabilizers.names, st.stabilizers.tensions):
-        row[f"pfl_{n}_N"] = T
-    q = result.q
-    for i, name in enumerate(("x", "y", "z")):
-        row[f"patella_{name}_mm"] = 1e3 * q[6 + i]
-    row["patella_flexion_deg"] = np.degrees(q[9])
-    row["patella_tilt_deg"] = np.degrees(q[10])
-    row["patella_rotation_deg"] = np.degrees(q[11])
-    return row
