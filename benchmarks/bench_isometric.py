@@ -1,13 +1,22 @@
-"""Timing of the isometric equilibrium (maximum extension), beside an FD-Jacobian scipy baseline.
+"""Timing of the isometric equilibrium, beside an FD-Jacobian scipy baseline measured in the same run.
 
-    python benchmarks/bench_isometric.py [--quick]
+    python benchmarks/bench_isometric.py [--quick] [--task extension|flexion|both]
 
-Figures: one warm-started isometric equilibrium (Newton with the exact Jacobian from the solution
-1 deg away), the same solve with scipy.optimize.root (hybr, finite-difference Jacobian, same start,
-same scaled residual), one residual + Jacobian evaluation, and a 91-angle extension sweep (0-90 deg).
+Figures (median of repeats, one core, compiled kernels already cached):
+* per component at one pose (45 deg, maximum extension): kinematics, ligaments, tibiofemoral
+  contact, patellar stabilizers, muscle paths (with and without second derivatives), Hill solve,
+  patellofemoral contact, and the whole residual + exact Jacobian (``IsometricKnee.evaluate``);
+* one warm-started isometric equilibrium (Newton with the exact Jacobian from the solution 1 deg
+  away) and the same solve with scipy.optimize.root (hybr, finite-difference Jacobian, same start,
+  same scaled residual);
+* a 91-angle sweep (0-90 deg, continuation, ``isometric_sweep``) and the same 91 angles solved by
+  scipy hybr, each from the previous angle's scipy solution (secant predictor as the sweep),
+  with the activation of the Newton sweep at that angle.
+The load average is printed: on a busy machine the figures are not comparable.
 """
 
 import argparse
+import os
 import statistics
 import time
 
@@ -19,6 +28,7 @@ from knee3d.experiments.isometric import isometric_sweep, solve_first_angle
 from knee3d.isometric import IsometricKnee, IsometricTask, solve_isometric
 from knee3d.muscle_parameters import load_muscle_set
 from knee3d.patellofemoral import load_patellofemoral
+from knee3d.equilibrium import SolverOptions
 
 
 def median_time(fn, n):
@@ -31,37 +41,109 @@ def median_time(fn, n):
     return statistics.median(ts), out
 
 
+def components(knee, z, phi, act, rep):
+    q = knee.q_from_z(z, phi)
+    kin = knee.kinematics.compute(q, True)
+    tib, pat = kin.tibia, kin.patella
+    paths = knee.paths.evaluate(kin)
+    rows = [
+        ("kinematics (pinocchio + dJ/dq)", lambda: knee.kinematics.compute(q, True)),
+        ("12 ligaments", lambda: knee.passive.ligaments.evaluate(tib, True)),
+        ("tibiofemoral contact", lambda: knee.passive.contact.evaluate(tib, True, False)),
+        ("2 patellar stabilizers", lambda: knee.stabilizers.evaluate(pat, True)),
+        ("muscle paths, 2nd order", lambda: knee.paths.evaluate(kin, second_order=True)),
+        ("muscle paths, 1st order", lambda: knee.paths.evaluate(kin, second_order=False)),
+        ("Hill solve (13 muscles)", lambda: knee.hill.solve(paths.length, act)),
+        ("patellofemoral contact", lambda: knee.pf.evaluate(kin, True)),
+        ("evaluate: residual + exact Jacobian", lambda: knee.evaluate(z, phi, act)),
+        ("evaluate: residual only", lambda: knee.evaluate(z, phi, act, derivatives=False)),
+    ]
+    print("  components at 45 deg (median):")
+    for name, fn in rows:
+        fn()
+        t, _ = median_time(fn, rep)
+        print(f"    {name:38s} {t * 1e3:8.3f} ms")
+
+
+def scipy_sweep(knee, task, sweep):
+    """The sweep's angles by scipy hybr (FD Jacobian), outward from 45 deg as the sweep, each start
+    a secant prediction through the two previous scipy solutions; activation as the Newton sweep."""
+    opts = SolverOptions()
+    order = np.argsort(sweep.flexion_deg)
+    start = float(np.radians(45.0))
+    seed = next(r for r in sweep.results if abs(r.flexion_rad - start) < 1e-9 and r.converged)
+    n_ok, n_fev = 0, 0
+    for side in ([i for i in order if sweep.flexion_deg[i] >= 45.0],
+                 [i for i in order[::-1] if sweep.flexion_deg[i] < 45.0]):
+        hist = [(seed.flexion_rad, seed.z.copy())]
+        for i in side:
+            res = sweep.results[i]
+            if res.state is None:
+                continue
+            phi, act = res.flexion_rad, res.state.activation
+            (a1, z1) = hist[-1]
+            z0 = z1 if len(hist) < 2 or abs(a1 - hist[-2][0]) < 1e-12 else \
+                z1 + (z1 - hist[-2][1]) * (phi - a1) / (a1 - hist[-2][0])
+
+            def f(z):
+                try:
+                    return knee.scale * knee.evaluate(z, phi, act, derivatives=False)[0]
+                except Exception:  # noqa: BLE001 - a failed evaluation is a large residual for hybr
+                    return np.full(15, 1e6)
+
+            s = root(f, z0, method="hybr", options={"xtol": 1e-12})
+            n_fev += s.nfev
+            r = f(s.x) / knee.scale
+            if s.success and knee.converged(r, opts):
+                n_ok += 1
+                hist.append((phi, s.x.copy()))
+    return n_ok, n_fev
+
+
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--quick", action="store_true", help="fewer repeats; extension only")
+    ap.add_argument("--task", choices=("extension", "flexion", "both"), default="both")
     args = ap.parse_args()
     rep = 3 if args.quick else 10
+    tasks = ("extension",) if args.quick and args.task == "both" else \
+        (("extension", "flexion") if args.task == "both" else (args.task,))
+    t0 = time.perf_counter()
     knee = IsometricKnee(load_parameters(), load_muscle_set(), load_patellofemoral())
-    task = IsometricTask("extension")
-    base = solve_first_angle(knee, task, np.radians(44.0))
-    act = base.state.activation
-    phi = np.radians(45.0)
-    t_eval, _ = median_time(lambda: knee.evaluate(base.z, phi, act), rep * 5)
-    t_new, r = median_time(lambda: solve_isometric(knee, task, phi, base.z, activation=act), rep)
-    nfev = {"n": 0}
+    print(f"knee3d isometric benchmarks (median of repeats; load average {os.getloadavg()[0]:.2f} on "
+          f"{os.cpu_count()} cores; building the knee took {time.perf_counter() - t0:.2f} s)")
+    for name in tasks:
+        task = IsometricTask(name)
+        base = solve_first_angle(knee, task, np.radians(44.0))
+        act = base.state.activation
+        phi = np.radians(45.0)
+        print(f" maximum {name}")
+        if name == "extension":
+            components(knee, base.z, phi, act, rep * 20)
+        t_new, r = median_time(lambda: solve_isometric(knee, task, phi, base.z, activation=act), rep)
+        nfev = {"n": 0}
 
-    def f(z):
-        nfev["n"] += 1
-        return knee.scale * knee.evaluate(z, phi, act, derivatives=False)[0]
+        def f(z):
+            nfev["n"] += 1
+            return knee.scale * knee.evaluate(z, phi, act, derivatives=False)[0]
 
-    def scipy_solve():
-        nfev["n"] = 0
-        return root(f, base.z, method="hybr", options={"xtol": 1e-12})
+        def scipy_solve():
+            nfev["n"] = 0
+            return root(f, base.z, method="hybr", options={"xtol": 1e-12})
 
-    t_sci, s = median_time(scipy_solve, rep)
-    print("knee3d isometric benchmarks (maximum extension, median of repeats)")
-    print(f"  residual + exact Jacobian: {t_eval * 1e3:.2f} ms")
-    print(f"  warm-started equilibrium at 45 deg: {t_new * 1e3:.1f} ms ({r.iterations} it, converged={r.converged})")
-    print(f"  scipy hybr FD-Jacobian, same start: {t_sci * 1e3:.1f} ms ({nfev['n']} fev, success={s.success}, "
-          f"max |dz| vs Newton {np.abs(s.x - r.z).max():.1e})")
-    t_sw, sw = median_time(lambda: isometric_sweep(knee, task, np.arange(0, 91, 1.0)), 1)
-    ok = sum(x.converged for x in sw.results)
-    print(f"  91-angle extension sweep: {t_sw:.2f} s ({ok}/91 converged)")
+        t_sci, s = median_time(scipy_solve, rep)
+        print(f"  warm-started equilibrium at 45 deg: {t_new * 1e3:7.2f} ms ({r.iterations} it, "
+              f"converged={r.converged})")
+        print(f"  scipy hybr FD-Jacobian, same start: {t_sci * 1e3:7.2f} ms ({nfev['n']} fev, success={s.success}, "
+              f"max |dz| vs Newton {np.abs(s.x - r.z).max():.1e})")
+        angles = np.arange(0, 91, 1.0)
+        t_sw, sw = median_time(lambda: isometric_sweep(knee, task, angles), 1)
+        ok = sum(x.converged for x in sw.results)
+        its = sum(x.iterations for x in sw.results)
+        print(f"  91-angle {name} sweep (0-90 deg): {t_sw:6.3f} s ({ok}/91 converged, {its} Newton iterations, "
+              f"{t_sw / 91 * 1e3:.2f} ms per angle)")
+        t_ss, (n_ok, n_fev) = median_time(lambda: scipy_sweep(knee, task, sw), 1)
+        print(f"  same 91 angles with scipy hybr FD-Jacobian: {t_ss:6.3f} s ({n_ok}/91 succeeded, {n_fev} fev)")
 
 
 if __name__ == "__main__":

@@ -294,9 +294,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     sp = sub.add_parser("calibrate-muscles", help="fit muscle force scales and tendon slack lengths to torque data")
     sp.add_argument("--out", required=True, help="muscle TOML to write (plus .report.md and .report.png)")
-    sp.add_argument("--angles", default="0:90:10", help="sweep angles of the fit, deg (default 0:90:10)")
+    sp.add_argument("--angles", default="0:90:5", help="sweep angles of the fit, deg (default 0:90:5, the grid of reproduce)")
     sp.add_argument("--targets", default=None, help="torque targets CSV (default: the packaged human data)")
-    sp.add_argument("--max-evaluations", type=int, default=120, help="limit on sweep-pair evaluations")
+    sp.add_argument("--max-evaluations", type=int, default=120, help="limit on Levenberg-Marquardt trial evaluations (each: both sweeps), after the start grid")
     isometric_common(sp)
     sp.set_defaults(func=cmd_calibrate_muscles)
 

@@ -1,5 +1,203 @@
-"""Command line: ``knee3d sensitivity`` (placeholder: not yet implemented)."""
+"""Command line: ``knee3d sensitivity`` (local derivatives, Morris, Sobol; serial or on Dask).
+
+    knee3d sensitivity --space ligaments-contact --method morris --task extension --angles 0:90:10 \\
+        --outputs "max(lig_pAC_N),max(tf_total_N),torque_Nm@60" --samples 10 --out study --workers 2
+
+Writes into ``--out``: ``study.json``, ``design.csv`` and ``results.csv`` (one row per sample and angle,
+appended as batches finish; a rerun resumes), ``outputs.csv`` (the scalar outputs per sample),
+``indices.csv`` and ``morris.png`` / ``sobol.png``; for ``--method local``: ``local.csv`` and
+``tornado.png``. Exit status 3 when a sample failed or an output could not be analysed.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from .errors import Knee3dError
+
+EXIT_INTERRUPTED = 130
 
 
 def register(sub) -> None:
     """Add the ``sensitivity`` sub-command to the knee3d argument parser's sub-parsers ``sub``."""
+    from .experiments.sensitivity.outputs import DEFAULT_OUTPUTS
+    sp = sub.add_parser("sensitivity", help="parameter sensitivities: local (implicit function theorem), "
+                                            "Morris or Sobol (SALib), serial or on Dask",
+                        description="Which parameters drive the outputs of an isometric sweep, and by how much.")
+    sp.add_argument("--space", required=True,
+                    help="parameter space TOML, or a packaged space name (ligaments-contact, muscles)")
+    sp.add_argument("--method", required=True, choices=["local", "morris", "sobol"])
+    sp.add_argument("--task", default="extension", choices=["extension", "flexion"])
+    sp.add_argument("--angles", default="0:90:10", help="flexion angles, deg (default 0:90:10)")
+    sp.add_argument("--outputs", default=DEFAULT_OUTPUTS,
+                    help="comma list of COLUMN@ANGLE, max(COLUMN), min(COLUMN), mean(COLUMN) or COLUMN (every "
+                         f"angle), COLUMN any sweep column (default {DEFAULT_OUTPUTS})")
+    sp.add_argument("--samples", type=int, default=None,
+                    help="morris: trajectories r (r (D+1) solves, default 10); sobol: base sample N, a power of 2 "
+                         "(N (D+2) solves, default 64)")
+    sp.add_argument("--out", required=True, help="output folder (rerun with the same folder to resume)")
+    where = sp.add_mutually_exclusive_group()
+    where.add_argument("--workers", type=int, default=None, help="start a local dask cluster with N worker processes")
+    where.add_argument("--scheduler", default=None, help="address of an existing dask scheduler (tcp://host:port)")
+    sp.add_argument("--seed", type=int, default=0, help="seed of the design (default 0)")
+    sp.add_argument("--levels", type=int, default=4, help="morris grid levels (default 4)")
+    sp.add_argument("--second-order", action="store_true", help="sobol: also second-order indices (N (2D+2) solves)")
+    sp.add_argument("--batch-size", type=int, default=1, help="samples per task / per write (default 1)")
+    sp.add_argument("--on-failure", default="refuse", choices=["refuse", "drop"],
+                    help="outputs with failed samples: refuse to analyse them (default), or drop the Morris "
+                         "trajectories / Saltelli blocks that hold them")
+    sp.add_argument("--fd-check", action="store_true",
+                    help="local: also finite differences of re-solved equilibria, side by side")
+    sp.add_argument("--params", default=None, help="knee parameter TOML file (default: the packaged knee)")
+    sp.add_argument("--muscles", default=None, help="muscle TOML file (default: the packaged muscles)")
+    sp.add_argument("--patellofemoral", default=None, help="patellofemoral TOML file (default: packaged)")
+    sp.add_argument("--pad-distance", type=float, default=0.35, help="pad distance below the knee, m (default 0.35)")
+    sp.set_defaults(func=cmd_sensitivity)
+
+
+def cmd_sensitivity(args) -> int:
+    from .cli import _progress, parse_angles
+    from .experiments.isometric import MAX_FLEXION_DEG
+    from .experiments.passive import check_flexion_angles
+    from .experiments.sensitivity.model import ModelParameters
+    from .experiments.sensitivity.outputs import parse_outputs
+    from .experiments.sensitivity.solve import nominal_solution
+    from .experiments.sensitivity.space import load_space
+
+    angles = check_flexion_angles(parse_angles(args.angles))
+    if angles.max() > MAX_FLEXION_DEG:
+        raise Knee3dError(f"isometric sweeps cover 0-{MAX_FLEXION_DEG:g} deg; got {angles.max():g} deg")
+    if args.method == "local" and (args.workers is not None or args.scheduler is not None or args.samples is not None):
+        raise Knee3dError("--samples, --workers and --scheduler belong to morris and sobol; local sensitivities "
+                          "take one nominal solve per angle plus residual evaluations and run in this process")
+    model = ModelParameters.load(args.params, args.muscles, args.patellofemoral, args.pad_distance)
+    space = load_space(args.space, model)
+    out = Path(args.out)
+    try:
+        bar, cb = _progress(len(angles), f"nominal {args.task} sweep")
+        try:
+            nominal = nominal_solution(model, args.task, angles, progress=cb)
+        finally:
+            if bar is not None:
+                bar.close()
+        outputs = parse_outputs(args.outputs, angles, nominal.output_columns)
+        if args.method == "local":
+            return _local(args, model, space, nominal, outputs, out)
+        return _global(args, model, space, nominal, outputs, out)
+    except KeyboardInterrupt:
+        if args.method == "local":
+            print("\ninterrupted", file=sys.stderr)
+        else:
+            done = _count_done(out, len(angles))
+            print(f"\ninterrupted: {done} complete samples are in {out / 'results.csv'}; rerun the same command "
+                  "to resume", file=sys.stderr)
+        return EXIT_INTERRUPTED
+
+
+def _local(args, model, space, nominal, outputs, out):
+    from .cli import _progress
+    from .experiments.sensitivity.local import fd_sensitivities, local_sensitivities, local_table
+    from .outputs.sensitivity_plots import plot_tornado
+    from .outputs.tables import write_csv
+    out.mkdir(parents=True, exist_ok=True)
+    bar, cb = _progress(space.dimension, "local sensitivities (parameters)")
+    ls = local_sensitivities(model, space, nominal, progress=cb)
+    if bar is not None:
+        bar.close()
+    fd = None
+    if args.fd_check:
+        bar, cb = _progress(space.dimension, "finite differences of re-solved equilibria")
+        fd = fd_sensitivities(model, space, nominal, progress=cb)
+        if bar is not None:
+            bar.close()
+    rows = local_table(ls, outputs, fd)
+    paths = [write_csv(rows, out / "local.csv")] + plot_tornado(rows, out / "tornado")
+    for p in paths:
+        print(f"wrote {p}")
+    n_a = len(nominal.angles_deg)
+    print(f"local sensitivities of {len(outputs)} output(s) to {space.dimension} parameters at {n_a} angle(s): "
+          f"{ls.seconds:.2f} s (implicit function theorem, {ls.evaluations} residual evaluations)")
+    if fd is not None:
+        worst = max((r["fd_rel_diff"] for r in rows if np.isfinite(r["fd_rel_diff"])), default=float("nan"))
+        print(f"finite differences of re-solved equilibria: {fd.seconds:.2f} s ({fd.notes['newton_iterations']} "
+              f"Newton iterations); largest relative difference {worst:.1e}")
+    _print_top(rows, "elasticity", "elasticity")
+    bad = [s for s in ls.status if not s.startswith("ok")]
+    if bad:
+        print(f"not differentiated at {len(bad)} angle(s): {'; '.join(sorted(set(bad)))}", file=sys.stderr)
+        return 3
+    return 0
+
+
+def _global(args, model, space, nominal, outputs, out):
+    from .experiments.sensitivity import global_
+    from .experiments.sensitivity.runner import StudySpec, run_study
+    from .outputs.sensitivity_plots import plot_morris, plot_sobol
+    from .outputs.tables import write_csv
+    samples = args.samples if args.samples is not None else (10 if args.method == "morris" else 64)
+    spec = StudySpec(args.method, args.task, tuple(float(a) for a in nominal.angles_deg), samples, args.seed,
+                     args.levels, args.second_order)
+    n = global_.n_samples(args.method, space.dimension, samples, args.second_order)
+    where = (f"{args.workers} local dask worker(s)" if args.workers else
+             f"the dask scheduler at {args.scheduler}" if args.scheduler else "this process")
+    print(f"{args.method}: {space.dimension} parameters, {n} samples x {len(nominal.angles_deg)} angles on {where}")
+    run = run_study(model, space, spec, out, workers=args.workers, scheduler=args.scheduler,
+                    batch_size=args.batch_size, nominal=nominal)
+    for note in run.notes:
+        print(note)
+    solves = run.computed * len(nominal.angles_deg)
+    rate = f", {solves / run.seconds:.1f} solves/s" if run.computed and run.seconds > 0 else ""
+    print(f"solved {run.computed} sample(s) ({solves} equilibria) in {run.seconds:.1f} s{rate}; "
+          f"{run.reused} reused from an earlier run")
+    Y = run.outputs(outputs)
+    rows = global_.analyze(space, args.method, run.unit, Y, args.levels, args.second_order, args.seed,
+                           args.on_failure)
+    table = []
+    failed = set(run.failed_samples)
+    for s in range(run.n_samples):
+        row = {"sample": s, "failed": s in failed}
+        row.update({p: float(v) for p, v in zip(space.names, run.x[s])})
+        row.update({k: float(v[s]) for k, v in Y.items()})
+        table.append(row)
+    paths = [write_csv(table, out / "outputs.csv"), write_csv(rows, out / "indices.csv")]
+    paths += (plot_morris if args.method == "morris" else plot_sobol)(rows, out / args.method)
+    for p in paths:
+        print(f"wrote {p}")
+    _print_top(rows, "mu_star" if args.method == "morris" else "ST", "mu*" if args.method == "morris" else "ST")
+    code = 0
+    if failed:
+        print(f"{len(failed)} of {run.n_samples} samples failed at some angle (their rows in results.csv say "
+              f"why): {', '.join(map(str, sorted(failed)[:20]))}", file=sys.stderr)
+        code = 3
+    skipped = sorted({r["output"] for r in rows if str(r["status"]).startswith("not analysed")})
+    if skipped:
+        print(f"not analysed: {', '.join(skipped)} (see the status column of indices.csv)", file=sys.stderr)
+        code = 3
+    return code
+
+
+def _count_done(out, n_angles):
+    import csv
+    try:
+        with (out / "results.csv").open() as fh:
+            samples = [r["sample"] for r in csv.DictReader(fh)]
+    except OSError:
+        return 0
+    from collections import Counter
+    return sum(1 for c in Counter(samples).values() if c == n_angles)
+
+
+def _print_top(rows, key, label, k=3):
+    by = {}
+    for r in rows:
+        by.setdefault(r["output"], []).append(r)
+    for name, rs in by.items():
+        vals = [(abs(r[key]), r) for r in rs if isinstance(r[key], float) and np.isfinite(r[key])]
+        if not vals:
+            print(f"  {name}: {rs[0]['status']}")
+            continue
+        top = sorted(vals, key=lambda t: -t[0])[:k]
+        print(f"  {name}: " + ", ".join(f"{r['parameter']} ({label} {r[key]:.3g})" for _, r in top))

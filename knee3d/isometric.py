@@ -27,6 +27,7 @@ flexion axis corrected by the moment of the limb's weight at the same pose.
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -153,6 +154,16 @@ class IsometricKnee:
         self.scale[3:6] = 1 / 0.05  # tibial moments -> N
         self.scale[9:12] = 1 / 0.02  # patellar moments -> N
 
+    def with_muscles(self, muscle_set) -> "IsometricKnee":
+        """The same knee with other muscle parameters (forces, slack lengths, fibre lengths): paths,
+        which depend only on the attachment and wrap geometry, are shared, not rebuilt."""
+        if muscle_set.names != self.muscle_set.names:
+            raise Knee3dError(f"with_muscles needs the same muscles {self.muscle_set.names}, got {muscle_set.names}")
+        new = copy.copy(self)
+        new.muscle_set = muscle_set
+        new.hill = HillModel(muscle_set)
+        return new
+
     # ------------------------------------------------------------------------------------------
     def activation(self, task: IsometricTask, moment_arms_flexion: np.ndarray) -> np.ndarray:
         """a = 1 for the task's agonists, ``cocontraction`` for the others. Muscles of neither
@@ -268,6 +279,19 @@ class IsometricKnee:
         r, J, st = self.evaluate(z, flexion_rad, activation)
         return r[:6], J[:6], st
 
+    def torque(self, z, flexion_rad, task: "IsometricTask") -> float:
+        """Dynamometer torque at unknowns ``z``: s (P g_pad + g_gravity)[flexion] (module docstring)."""
+        kin = self.kinematics.compute(self.q_from_z(z, flexion_rad), False)
+        tib = kin.tibia
+        y_t = tib.rotation[:, 1]
+        w = np.array([y_t[1], -y_t[0], 0.0])
+        e_pad = w / np.sqrt(w @ w)
+        x_pad = tib.points_to_world(self.pad_point_body[None])[0]
+        com = tib.points_to_world(np.asarray(self.params.shank.com_m, float)[None])[0]
+        g_pad = self._pad_generalized(tib, x_pad, e_pad)
+        g_grav, _ = wrench_generalized_force(tib, com[None], (self.params.shank.mass_kg * self.gravity)[None])
+        return float(task.sign * (z[14] * g_pad[FLEXION] + g_grav[FLEXION]))
+
     @staticmethod
     def _unit_generalized(tib, pat, xt, xa, u):
         """Generalized force of a unit tension: -u on the tibia at xt, +u on the patella at xa."""
@@ -301,27 +325,47 @@ class IsometricKnee:
 SLACK_FORCE_N = 1e-6  # = the force tolerance: a quadriceps head below it is slack
 
 
+# patellar / knee flexion ratios tried for an unloaded seat, nearest the typical 0.7 first, so that
+# the reported pose of an unloaded (statically undetermined) patella does not depend on the path
+SEAT_FLEXION_RATIOS = sorted(np.round(np.arange(0.6, 1.251, 0.05), 2), key=lambda r: (abs(r - 0.7), r))
+
+
 def quadriceps_slack(knee, z, flexion_rad, activation, tol_N: float = SLACK_FORCE_N):
     """(True, q) when an admissible unloaded patellar pose exists at the tibial pose of z: every
-    quadriceps head below ``tol_N`` (the force tolerance) and the patellar ligament not stretched,
-    with the patella seated in the groove (both facets touching, ligament at its length) or, where
-    seating fails, at the patellar pose of z. q is that configuration."""
+    quadriceps head and both patellar stabilizers (mPFL, lPFL) below ``tol_N`` (the force
+    tolerance) and the patellar ligament not stretched,
+    with the patella seated in the groove (both facets touching, ligament at its length). The
+    patellar/knee flexion ratios SEAT_FLEXION_RATIOS are tried in turn (an unloaded patella may rest
+    at any admissible pose; the first one found is reported); where none is admissible, the patellar
+    pose of z itself is checked. q is the admissible configuration found (else the last one checked)."""
     from .patellofemoral import seat_patella
-    q = knee.q_from_z(z, flexion_rad)
-    try:
-        q, _ = seat_patella(knee.pf, knee.kinematics, q, flexion_ratio=q[9] / q[3] if q[3] > 1e-6 else 0.7,
-                            ligament_length_m=knee.pl_length)
-    except ContactError:
-        q = knee.q_from_z(z, flexion_rad)
+    q_z = knee.q_from_z(z, flexion_rad)
+    ratios = [float(x) for x in SEAT_FLEXION_RATIOS]
+    candidates = []
+    for ratio in ratios:
+        try:
+            candidates.append(seat_patella(knee.pf, knee.kinematics, q_z, flexion_ratio=ratio,
+                                           ligament_length_m=knee.pl_length)[0])
+        except ContactError:
+            continue
+        if _unloaded_at(knee, candidates[-1], activation, tol_N):
+            return True, candidates[-1]
+    if _unloaded_at(knee, q_z, activation, tol_N):
+        return True, q_z
+    return False, (candidates[-1] if candidates else None)
+
+
+def _unloaded_at(knee, q, activation, tol_N):
     try:
         kin = knee.kinematics.compute(q, False)
         F = knee.hill.solve(knee.paths.evaluate(kin, second_order=False).length, activation).tendon_force
     except (ContactError, MuscleSolveError):
-        return False, None
+        return False
     xt = kin.tibia.points_to_world(knee.tuberosity[None])[0]
     xa = kin.patella.points_to_world(knee.apex[None])[0]
     not_stretched = np.linalg.norm(xt - xa) <= knee.pl_length + GAP_TOL_M
-    return bool(np.all(F[knee._ext] < tol_N) and not_stretched), q
+    stabilizers_slack = np.all(knee.stabilizers.evaluate(kin.patella, False).tensions < tol_N)
+    return bool(np.all(F[knee._ext] < tol_N) and not_stretched and stabilizers_slack)
 
 
 def _solve_unloaded(knee, task, flexion_rad, z, activation, options):
@@ -346,6 +390,47 @@ def _solve_unloaded(knee, task, flexion_rad, z, activation, options):
                        options, recoverable=(ContactError, MuscleSolveError))
     z[idx] = out.z
     return z, out
+
+
+UNLOADED_UNKNOWNS = np.array([0, 1, 2, 3, 4, 14])  # tibia (5) + pad: the unknowns of _solve_unloaded
+
+
+def equilibrium_sensitivity(knee: IsometricKnee, result: "IsometricResult", dresidual_dp: np.ndarray) -> np.ndarray:
+    """dz/dp at a converged equilibrium by the implicit function theorem: R(z(p), p) = 0 gives
+    dz/dp = -(dR/dz)^-1 dR/dp, with the solver's exact Jacobian dR/dz at the solution.
+
+    ``dresidual_dp`` (15, n): partial derivatives of the residual at fixed z. With an unloaded
+    patella only the tibial sub-system (6 equations in the tibial coordinates and the pad) holds;
+    the patella's unknowns then do not move (their rows are zero).
+    """
+    if not result.converged:
+        raise Knee3dError(f"sensitivity needs a converged equilibrium (status {result.status!r} at "
+                          f"{np.degrees(result.flexion_rad):.1f} deg)")
+    _, J, _ = knee.evaluate(result.z, result.flexion_rad, result.state.activation)
+    dR = np.asarray(dresidual_dp, float)
+    dz = np.zeros((N_UNKNOWNS, dR.shape[1]))
+    if result.patella_unloaded:
+        idx = UNLOADED_UNKNOWNS
+        dz[idx] = -np.linalg.solve(J[:6][:, idx], dR[:6])
+    else:
+        dz[:] = -np.linalg.solve(J, dR)
+    return dz
+
+
+def torque_gradient(knee: IsometricKnee, result: "IsometricResult", step_m: float = 1e-7) -> np.ndarray:
+    """d(torque)/dz (15,): exact in the pad force (the torque is linear in it), central differences
+    (step ``step_m``, rad for rotations) in the five tibial coordinates; zero for the rest."""
+    z, phi, task = result.z, result.flexion_rad, result.task
+    g = np.zeros(N_UNKNOWNS)
+    for i in range(5):
+        zp, zm = z.copy(), z.copy()
+        zp[i] += step_m
+        zm[i] -= step_m
+        g[i] = (knee.torque(zp, phi, task) - knee.torque(zm, phi, task)) / (2 * step_m)
+    z1 = z.copy()
+    z1[14] = z[14] + 1.0
+    g[14] = knee.torque(z1, phi, task) - knee.torque(z, phi, task)
+    return g
 
 
 def solve_isometric(knee: IsometricKnee, task: IsometricTask, flexion_rad: float, z0, activation=None,
@@ -398,7 +483,7 @@ def solve_isometric(knee: IsometricKnee, task: IsometricTask, flexion_rad: float
     if out.state is not None or np.all(np.isfinite(r)):
         try:
             _, _, state = knee.evaluate(out.z, flexion_rad, activation, derivatives=False, details=True)
-            torque = float(task.sign * (state.tau_pad[FLEXION] + state.tau_gravity[FLEXION]))
+            torque = knee.torque(out.z, flexion_rad, task)
         except (ContactError, MuscleSolveError):
             state = None
     status = out.status

@@ -25,8 +25,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 import pinocchio as pin
+
+# compiled kernels: cached on disk (a fresh checkout compiles them once); IEEE division semantics
+_jit = numba.njit(cache=True, error_model="numpy", nogil=True)
 
 TIBIA = slice(0, 6)
 PATELLA = slice(6, 12)
@@ -157,25 +161,135 @@ def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return out
 
 
-_PAIRS = np.array([(k, j) for k in range(6) for j in range(k)])
+@_jit
+def _jacobian_derivative_kernel(J, c0):
+    n = J.shape[1]
+    dJ = np.zeros((6, n, n))
+    for k in range(c0, c0 + 6):
+        for j in range(c0, k):  # dJ_k/dq_j = J_j x J_k for j < k within one chain
+            vj0, vj1, vj2, wj0, wj1, wj2 = J[0, j], J[1, j], J[2, j], J[3, j], J[4, j], J[5, j]
+            vk0, vk1, vk2, wk0, wk1, wk2 = J[0, k], J[1, k], J[2, k], J[3, k], J[4, k], J[5, k]
+            dJ[0, k, j] = (wj1 * vk2 - wj2 * vk1) + (vj1 * wk2 - vj2 * wk1)
+            dJ[1, k, j] = (wj2 * vk0 - wj0 * vk2) + (vj2 * wk0 - vj0 * wk2)
+            dJ[2, k, j] = (wj0 * vk1 - wj1 * vk0) + (vj0 * wk1 - vj1 * wk0)
+            dJ[3, k, j] = wj1 * wk2 - wj2 * wk1
+            dJ[4, k, j] = wj2 * wk0 - wj0 * wk2
+            dJ[5, k, j] = wj0 * wk1 - wj1 * wk0
+    return dJ
 
 
 def _jacobian_derivative(J: np.ndarray, cols: slice) -> np.ndarray:
     """dJ[:, k, j] = dJ_k/dq_j = J_j x J_k (spatial motion cross) for j < k within one chain."""
-    n = J.shape[1]
-    dJ = np.zeros((6, n, n))
-    k, j = _PAIRS[:, 0] + cols.start, _PAIRS[:, 1] + cols.start
-    vj, wj, vk, wk = J[:3, j].T, J[3:, j].T, J[:3, k].T, J[3:, k].T
-    dJ[:3, k, j] = (cross(wj, vk) + cross(vj, wk)).T
-    dJ[3:, k, j] = cross(wj, wk).T
-    return dJ
+    return _jacobian_derivative_kernel(J, cols.start)
+
+
+@_jit
+def point_jacobians_kernel(x, J):
+    """Compiled :func:`point_jacobians` (callable from other numba kernels): x (m, 3) -> (m, 3, n)."""
+    m, n = x.shape[0], J.shape[1]
+    out = np.empty((m, 3, n))
+    for i in range(m):
+        x0, x1, x2 = x[i, 0], x[i, 1], x[i, 2]
+        for k in range(n):
+            w0, w1, w2 = J[3, k], J[4, k], J[5, k]
+            out[i, 0, k] = J[0, k] + (w1 * x2 - w2 * x1)
+            out[i, 1, k] = J[1, k] + (w2 * x0 - w0 * x2)
+            out[i, 2, k] = J[2, k] + (w0 * x1 - w1 * x0)
+    return out
 
 
 def point_jacobians(points_world: np.ndarray, J: np.ndarray) -> np.ndarray:
     """dx/dq of body-fixed points, (m, 3, n): v_k + omega_k x x."""
-    Jv, Jw = J[:3], J[3:]
-    c = cross(Jw.T[None, :, :], points_world[:, None, :])  # (m, n, 3)
-    return Jv[None] + c.transpose(0, 2, 1)
+    return point_jacobians_kernel(np.asarray(points_world, float).reshape(-1, 3), J)
+
+
+@_jit
+def wrench_kernel(J, dJ, x, f, df, dx, moment, dmoment, derivatives):
+    """Compiled :func:`wrench_generalized_force` (callable from other numba kernels): tau = J^T W,
+    W = [sum f; sum x x f + moment], and with ``derivatives`` dtau = J^T dW + dJ^T W, dW from df
+    (m, 3, n), dx (m, 3, n) and dmoment (3, n); otherwise df, dx, dmoment, dJ are not read."""
+    m, n = x.shape[0], J.shape[1]
+    W = np.zeros(6)
+    for i in range(m):
+        for a in range(3):
+            W[a] += f[i, a]
+    for i in range(m):
+        W[3] += x[i, 1] * f[i, 2] - x[i, 2] * f[i, 1]
+        W[4] += x[i, 2] * f[i, 0] - x[i, 0] * f[i, 2]
+        W[5] += x[i, 0] * f[i, 1] - x[i, 1] * f[i, 0]
+    for a in range(3):
+        W[3 + a] += moment[a]
+    tau = np.zeros(n)
+    for k in range(n):
+        s = 0.0
+        for a in range(6):
+            s += J[a, k] * W[a]
+        tau[k] = s
+    dtau = np.zeros((n, n))
+    if not derivatives:
+        return tau, dtau
+    dW = np.zeros((6, n))
+    for i in range(m):
+        for j in range(n):
+            for a in range(3):
+                dW[a, j] += df[i, a, j]
+    for i in range(m):
+        f0, f1, f2 = f[i, 0], f[i, 1], f[i, 2]
+        x0, x1, x2 = x[i, 0], x[i, 1], x[i, 2]
+        for j in range(n):
+            a0, a1, a2 = dx[i, 0, j], dx[i, 1, j], dx[i, 2, j]
+            b0, b1, b2 = df[i, 0, j], df[i, 1, j], df[i, 2, j]
+            dW[3, j] += (a1 * f2 - a2 * f1) + (x1 * b2 - x2 * b1)
+            dW[4, j] += (a2 * f0 - a0 * f2) + (x2 * b0 - x0 * b2)
+            dW[5, j] += (a0 * f1 - a1 * f0) + (x0 * b1 - x1 * b0)
+    for a in range(3):
+        for j in range(n):
+            dW[3 + a, j] += dmoment[a, j]
+    for k in range(n):
+        for j in range(n):
+            s = 0.0
+            for a in range(6):
+                s += J[a, k] * dW[a, j]
+            t = 0.0
+            for a in range(6):
+                t += dJ[a, k, j] * W[a]
+            dtau[k, j] = s + t
+    return tau, dtau
+
+
+@_jit
+def lu_solve_kernel(M, B):
+    """Solve M X = B (small, dense) in place (Gaussian elimination with partial pivoting, as LAPACK gesv);
+    returns False for an exactly singular M."""
+    n, r = M.shape[0], B.shape[1]
+    for k in range(n):
+        p = k
+        for i in range(k + 1, n):
+            if abs(M[i, k]) > abs(M[p, k]):
+                p = i
+        if M[p, k] == 0.0:
+            return False
+        if p != k:
+            for j in range(n):
+                M[k, j], M[p, j] = M[p, j], M[k, j]
+            for j in range(r):
+                B[k, j], B[p, j] = B[p, j], B[k, j]
+        for i in range(k + 1, n):
+            l = M[i, k] / M[k, k]
+            for j in range(k + 1, n):
+                M[i, j] -= l * M[k, j]
+            for j in range(r):
+                B[i, j] -= l * B[k, j]
+    for k in range(n - 1, -1, -1):
+        for j in range(r):
+            s = B[k, j]
+            for i in range(k + 1, n):
+                s -= M[k, i] * B[i, j]
+            B[k, j] = s / M[k, k]
+    return True
+
+
+_ZERO3 = np.zeros(3)
 
 
 def wrench_generalized_force(body: BodyState, x: np.ndarray, f: np.ndarray,
@@ -187,21 +301,19 @@ def wrench_generalized_force(body: BodyState, x: np.ndarray, f: np.ndarray,
     exact dtau/dq = dJ^T W + J^T dW/dq is returned as well; dx/dq comes from the body's Jacobian
     (body-fixed points) unless ``dx_dq`` (m, 3, n) is given (points that slide, e.g. contact).
     """
-    F = f.sum(axis=0)
-    M = cross(x, f).sum(axis=0)
-    if moment is not None:
-        M = M + moment
-    W = np.concatenate([F, M])
     J = body.jacobian
-    tau = J.T @ W
+    x = np.asarray(x, float).reshape(-1, 3)
+    f = np.asarray(f, float).reshape(-1, 3)
+    mom = _ZERO3 if moment is None else np.asarray(moment, float)
     if df_dq is None:
+        tau, _ = wrench_kernel(J, _NO_DJ, x, f, _NO_D3, _NO_D3, mom, _NO_DM, False)
         return tau, None
-    dx = point_jacobians(x, J) if dx_dq is None else dx_dq
-    dF = df_dq.sum(axis=0)
-    dxT, dfT = dx.transpose(0, 2, 1), df_dq.transpose(0, 2, 1)  # (m, n, 3)
-    dM = (cross(dxT, f[:, None, :]) + cross(x[:, None, :], dfT)).sum(axis=0).T
-    if dmoment_dq is not None:
-        dM = dM + dmoment_dq
-    dW = np.concatenate([dF, dM])
-    dtau = J.T @ dW + np.einsum("ikj,i->kj", body.jacobian_derivative, W)
-    return tau, dtau
+    n = J.shape[1]
+    dx = point_jacobians_kernel(x, J) if dx_dq is None else np.asarray(dx_dq, float)
+    dm = np.zeros((3, n)) if dmoment_dq is None else np.asarray(dmoment_dq, float)
+    return wrench_kernel(J, body.jacobian_derivative, x, f, np.asarray(df_dq, float), dx, mom, dm, True)
+
+
+_NO_DJ = np.zeros((6, NQ, NQ))
+_NO_D3 = np.zeros((1, 3, NQ))
+_NO_DM = np.zeros((3, NQ))

@@ -14,11 +14,13 @@ U = L0 * integral F d(eps), so dU/dL = F and the generalized force is -dU/dq = J
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
-from .kinematics import BodyState, point_jacobians
+from .kinematics import BodyState
 from .parameters import KneeParameters
 
 
@@ -89,19 +91,61 @@ class LigamentSet:
         self.slack_length = self.reference_length / (1.0 + self.reference_strain)
 
     def evaluate(self, tibia: BodyState, derivatives: bool = True) -> LigamentState:
-        xt = tibia.points_to_world(self.tibia_points_body)
-        d = xt - self.femur_points
-        L = np.linalg.norm(d, axis=1)
-        u = d / L[:, None]
-        eps = (L - self.slack_length) / self.slack_length
-        T, dT = blankevoort_force(eps, self.stiffness, self.transition_strain)
-        f = -T[:, None] * u
-        df = None
+        """Lengths, strains, tensions, forces on the moving body and (optionally) their q-derivative
+        df/dq = K dx_t/dq with df/dx_t = -(dT/dL) u u^T - (T/L)(I - u u^T) (compiled kernel)."""
+        xt, L, eps, T, f, df, U = _ligament_kernel(tibia.rotation, tibia.translation, tibia.jacobian,
+                                                   self.tibia_points_body, self.femur_points, self.slack_length,
+                                                   self.stiffness, self.transition_strain, derivatives)
+        return LigamentState(L, eps, T, self.femur_points, xt, f, df if derivatives else None, float(U))
+
+
+_jit = numba.njit(cache=True, error_model="numpy", nogil=True)
+
+
+@_jit
+def _ligament_kernel(R, t, J, p_body, x_femur, L0, k, et, derivatives):
+    """The bundles of :meth:`LigamentSet.evaluate` (same expressions as blankevoort_force/energy)."""
+    m, n = p_body.shape[0], J.shape[1]
+    xt = np.empty((m, 3))
+    L = np.empty(m)
+    eps = np.empty(m)
+    T = np.empty(m)
+    f = np.empty((m, 3))
+    df = np.zeros((m, 3, n)) if derivatives else np.zeros((1, 3, n))
+    U = 0.0
+    for i in range(m):
+        p = p_body[i]
+        for a in range(3):
+            xt[i, a] = (p[0] * R[a, 0] + p[1] * R[a, 1] + p[2] * R[a, 2]) + t[a]
+        d0, d1, d2 = xt[i, 0] - x_femur[i, 0], xt[i, 1] - x_femur[i, 1], xt[i, 2] - x_femur[i, 2]
+        Li = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+        u = (d0 / Li, d1 / Li, d2 / Li)
+        e = (Li - L0[i]) / L0[i]
+        ki = k[i]
+        if e > 0 and e <= et:  # toe region
+            Ti, dTi = ki * e ** 2 / (2 * et), ki * e / et
+            ui = ki * e ** 3.0 / (6 * et)
+        elif e > et:  # linear region
+            Ti, dTi = ki * (e - et / 2), ki
+            ui = ki * et ** 2 / 6 + ki * ((e - et / 2) ** 2 - (et / 2) ** 2) / 2
+        else:
+            Ti, dTi, ui = 0.0, 0.0, 0.0
+        L[i], eps[i], T[i] = Li, e, Ti
+        U += L0[i] * ui
+        for a in range(3):
+            f[i, a] = -Ti * u[a]
         if derivatives:
-            # df/dx_t = -(dT/dL) u u^T - (T/L)(I - u u^T)
-            dTdL = dT / self.slack_length
-            uu = u[:, :, None] * u[:, None, :]
-            K = -(dTdL - T / L)[:, None, None] * uu - (T / L)[:, None, None] * np.eye(3)
-            df = K @ point_jacobians(xt, tibia.jacobian)
-        U = blankevoort_energy(eps, self.stiffness, self.transition_strain, self.slack_length).sum()
-        return LigamentState(L, eps, T, self.femur_points, xt, f, df, float(U))
+            dTdL = dTi / L0[i]
+            c1 = dTdL - Ti / Li
+            c2 = Ti / Li
+            x0, x1, x2 = xt[i, 0], xt[i, 1], xt[i, 2]
+            for j in range(n):
+                w0, w1, w2 = J[3, j], J[4, j], J[5, j]
+                v = (J[0, j] + (w1 * x2 - w2 * x1), J[1, j] + (w2 * x0 - w0 * x2), J[2, j] + (w0 * x1 - w1 * x0))
+                for a in range(3):
+                    s = 0.0
+                    for b in range(3):
+                        Kab = -c1 * (u[a] * u[b]) - c2 * (1.0 if a == b else 0.0)
+                        s += Kab * v[b]
+                    df[i, a, j] = s
+    return xt, L, eps, T, f, df, U

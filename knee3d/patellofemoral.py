@@ -39,9 +39,11 @@ from __future__ import annotations
 import math
 import tomllib
 from dataclasses import dataclass, fields
+from functools import cached_property
 from importlib import resources
 from pathlib import Path
 
+import numba
 import numpy as np
 
 from .errors import ContactError, ParameterError
@@ -54,6 +56,8 @@ DEFAULT_FILE = "patellofemoral.toml"
 # by total degree d = 0..4, then i = d..0
 EXPONENTS = np.array([(i, d - i) for d in range(5) for i in range(d, -1, -1)])
 
+_EXP_I = np.ascontiguousarray(EXPONENTS[:, 0])
+_EXP_J = np.ascontiguousarray(EXPONENTS[:, 1])
 _TOL_TANGENT = 1e-12  # |t . n| / |t| at convergence
 _MAX_STEP_THETA = 0.15  # rad per Newton step
 _MAX_STEP_Z = 0.004  # m per Newton step
@@ -83,30 +87,18 @@ class PolarQuarticSurface:
     support_z_max_m: tuple[float, ...]
 
     # -- the polynomial and its partial derivatives in (theta, z) -----------------------------
+    @cached_property
+    def kernel_parameters(self) -> np.ndarray:
+        """(theta_0, theta_s, z_0, z_s, x_c, y_c, c_00 .. c_04) packed for the compiled kernels."""
+        return np.array([self.theta_center_rad, self.theta_scale_rad, self.z_center_m, self.z_scale_m,
+                         *self.axis_point_m, *self.coefficients_m], float)
+
     def profile(self, theta, z):
         """P, (P_theta, P_z), (P_tt, P_tz, P_zz) at arrays theta, z (SI)."""
-        theta, z = np.asarray(theta, float), np.asarray(z, float)
-        s = (theta - self.theta_center_rad) / self.theta_scale_rad
-        w = (z - self.z_center_m) / self.z_scale_m
-        c = np.asarray(self.coefficients_m, float)
-        pw_s = [np.ones_like(s), s, s * s, s**3, s**4]
-        pw_w = [np.ones_like(w), w, w * w, w**3, w**4]
-        zero = np.zeros_like(s)
-        P = Ps = Pw = Pss = Psw = Pww = zero
-        for (i, j), cij in zip(EXPONENTS, c):
-            P = P + cij * pw_s[i] * pw_w[j]
-            if i >= 1:
-                Ps = Ps + cij * i * pw_s[i - 1] * pw_w[j]
-            if j >= 1:
-                Pw = Pw + cij * j * pw_s[i] * pw_w[j - 1]
-            if i >= 2:
-                Pss = Pss + cij * i * (i - 1) * pw_s[i - 2] * pw_w[j]
-            if i >= 1 and j >= 1:
-                Psw = Psw + cij * i * j * pw_s[i - 1] * pw_w[j - 1]
-            if j >= 2:
-                Pww = Pww + cij * j * (j - 1) * pw_s[i] * pw_w[j - 2]
-        a, b = 1.0 / self.theta_scale_rad, 1.0 / self.z_scale_m
-        return P, (Ps * a, Pw * b), (Pss * a * a, Psw * a * b, Pww * b * b)
+        theta, z = np.broadcast_arrays(np.asarray(theta, float), np.asarray(z, float))
+        out = _p4_many(self.kernel_parameters, theta.ravel(), z.ravel())
+        P, Pt, Pz, Ptt, Ptz, Pzz = (v.reshape(theta.shape)[()] for v in out)
+        return P, (Pt, Pz), (Ptt, Ptz, Pzz)
 
     # -- cylindrical coordinates --------------------------------------------------------------
     def coordinates(self, x):
@@ -165,20 +157,10 @@ class PolarQuarticSurface:
         """x, x_u (..., 3, 2) and x_uu (..., 3, 2, 2) with u = (theta, z); e = (cos, -sin, 0),
         e' = de/dtheta, e'' = -e: x_t = P_t e + P e', x_z = P_z e + e_z, x_tt = P_tt e + 2 P_t e' - P e,
         x_tz = P_tz e + P_z e', x_zz = P_zz e."""
-        theta, z = np.asarray(theta, float), np.asarray(z, float)
-        P, (Pt, Pz), (Ptt, Ptz, Pzz) = self.profile(theta, z)
-        c, s = np.cos(theta), np.sin(theta)
-        zero, one = np.zeros_like(c), np.ones_like(c)
-        e = np.stack([c, -s, zero], -1)
-        de = np.stack([-s, -c, zero], -1)
-        ez = np.stack([zero, zero, one], -1)
-        x = np.stack([self.axis_point_m[0] + P * c, self.axis_point_m[1] - P * s, z], -1)
-        xu = np.stack([Pt[..., None] * e + P[..., None] * de, Pz[..., None] * e + ez], -1)
-        xtt = (Ptt - P)[..., None] * e + 2 * Pt[..., None] * de
-        xtz = Ptz[..., None] * e + Pz[..., None] * de
-        xzz = Pzz[..., None] * e
-        xuu = np.stack([np.stack([xtt, xtz], -1), np.stack([xtz, xzz], -1)], -1)
-        return x, xu, xuu
+        theta, z = np.broadcast_arrays(np.asarray(theta, float), np.asarray(z, float))
+        x, xu, xuu = _point_derivatives_many(self.kernel_parameters, theta.ravel(), z.ravel())
+        sh = theta.shape
+        return x.reshape(sh + (3,)), xu.reshape(sh + (3, 2)), xuu.reshape(sh + (3, 2, 2))
 
     def contains(self, theta, z, margin_m: float = 0.0):
         """True where (theta, z) lies on the fitted data: theta in theta_range and z within the
@@ -200,6 +182,369 @@ def _principal_curvatures(g, H):
     k, v = np.linalg.eigh(T.T @ H @ T / gn)
     d = T @ v
     return k, d[:, 0], d[:, 1]
+
+
+# ----------------------------------------------------------------------------------------------
+# compiled kernels (numba; cached on disk): the groove polynomial, the contact-point Newton and the
+# gap derivatives, on scalars and small fixed-size arrays (numpy's per-call overhead dominated here)
+_jit = numba.njit(cache=True, error_model="numpy", nogil=True)
+
+
+@_jit
+def _p4(par, theta, z):
+    """P4 and its (theta, z) derivatives at one point; ``par`` = kernel_parameters."""
+    s = (theta - par[0]) / par[1]
+    w = (z - par[2]) / par[3]
+    ps = (1.0, s, s * s, s ** 3.0, s ** 4.0)
+    pw = (1.0, w, w * w, w ** 3.0, w ** 4.0)
+    P = Ps = Pw = Pss = Psw = Pww = 0.0
+    for t in range(_EXP_I.shape[0]):
+        i, j, c = _EXP_I[t], _EXP_J[t], par[6 + t]
+        P = P + c * ps[i] * pw[j]
+        if i >= 1:
+            Ps = Ps + c * i * ps[i - 1] * pw[j]
+        if j >= 1:
+            Pw = Pw + c * j * ps[i] * pw[j - 1]
+        if i >= 2:
+            Pss = Pss + c * i * (i - 1) * ps[i - 2] * pw[j]
+        if i >= 1 and j >= 1:
+            Psw = Psw + c * i * j * ps[i - 1] * pw[j - 1]
+        if j >= 2:
+            Pww = Pww + c * j * (j - 1) * ps[i] * pw[j - 2]
+    a, b = 1.0 / par[1], 1.0 / par[3]
+    return P, Ps * a, Pw * b, Pss * a * a, Psw * a * b, Pww * b * b
+
+
+@_jit
+def _p4_many(par, theta, z):
+    n = theta.shape[0]
+    out = np.empty((6, n))
+    for k in range(n):
+        out[0, k], out[1, k], out[2, k], out[3, k], out[4, k], out[5, k] = _p4(par, theta[k], z[k])
+    return out[0], out[1], out[2], out[3], out[4], out[5]
+
+
+@_jit
+def _point_derivatives_into(par, theta, z, x, xu, xuu):
+    """x (3,), x_u (3, 2), x_uu (3, 2, 2) of the parametric groove at (theta, z), written in place."""
+    P, Pt, Pz, Ptt, Ptz, Pzz = _p4(par, theta, z)
+    c, sn = math.cos(theta), math.sin(theta)
+    e0, e1 = c, -sn  # e = (cos, -sin, 0)
+    d0, d1 = -sn, -c  # e' = de/dtheta
+    x[0] = par[4] + P * c
+    x[1] = par[5] - P * sn
+    x[2] = z
+    xu[0, 0] = Pt * e0 + P * d0
+    xu[1, 0] = Pt * e1 + P * d1
+    xu[2, 0] = 0.0
+    xu[0, 1] = Pz * e0
+    xu[1, 1] = Pz * e1
+    xu[2, 1] = 1.0
+    q = Ptt - P
+    t2 = 2 * Pt
+    xuu[0, 0, 0] = q * e0 + t2 * d0
+    xuu[1, 0, 0] = q * e1 + t2 * d1
+    xuu[0, 1, 0] = xuu[0, 0, 1] = Ptz * e0 + Pz * d0
+    xuu[1, 1, 0] = xuu[1, 0, 1] = Ptz * e1 + Pz * d1
+    xuu[0, 1, 1] = Pzz * e0
+    xuu[1, 1, 1] = Pzz * e1
+    xuu[2, 0, 0] = xuu[2, 0, 1] = xuu[2, 1, 0] = xuu[2, 1, 1] = 0.0
+
+
+@_jit
+def _point_derivatives_many(par, theta, z):
+    n = theta.shape[0]
+    x = np.empty((n, 3))
+    xu = np.empty((n, 3, 2))
+    xuu = np.empty((n, 3, 2, 2))
+    for k in range(n):
+        _point_derivatives_into(par, theta[k], z[k], x[k], xu[k], xuu[k])
+    return x, xu, xuu
+
+
+@_jit
+def _relative_hessian_2x2(n, xuu):
+    """A = [n . x_uu] (symmetric 2x2) as (a00, a01, a11)."""
+    a00 = n[0] * xuu[0, 0, 0] + n[1] * xuu[1, 0, 0] + n[2] * xuu[2, 0, 0]
+    a01 = n[0] * xuu[0, 0, 1] + n[1] * xuu[1, 0, 1] + n[2] * xuu[2, 0, 1]
+    a11 = n[0] * xuu[0, 1, 1] + n[1] * xuu[1, 1, 1] + n[2] * xuu[2, 1, 1]
+    return a00, a01, a11
+
+
+@_jit
+def _min_eig_2x2(a00, a01, a11):
+    """Smaller eigenvalue of [[a00, a01], [a01, a11]]."""
+    m = 0.5 * (a00 + a11)
+    d = 0.5 * (a00 - a11)
+    return m - math.sqrt(d * d + a01 * a01)
+
+
+@_jit
+def _solve_2x2(a00, a01, a10, a11, b0, b1):
+    """LU with partial pivoting (as LAPACK getrf/getrs); ok False for an exactly singular matrix."""
+    if abs(a10) > abs(a00):
+        a00, a01, a10, a11, b0, b1 = a10, a11, a00, a01, b1, b0
+    if a00 == 0.0:
+        return 0.0, 0.0, False
+    l = a10 / a00
+    u11 = a11 - l * a01
+    if u11 == 0.0:
+        return 0.0, 0.0, False
+    x1 = (b1 - l * b0) / u11
+    x0 = (b0 - a01 * x1) / a00
+    return x0, x1, True
+
+
+@_jit
+def _groove_eval(par, n, u, x, xu, xuu):
+    """phi = n . x, r = n . x_u (2), |x_u| per column (2), writing x, x_u, x_uu."""
+    _point_derivatives_into(par, u[0], u[1], x, xu, xuu)
+    phi = x[0] * n[0] + x[1] * n[1] + x[2] * n[2]
+    r0 = n[0] * xu[0, 0] + n[1] * xu[1, 0] + n[2] * xu[2, 0]
+    r1 = n[0] * xu[0, 1] + n[1] * xu[1, 1] + n[2] * xu[2, 1]
+    s0 = math.sqrt(xu[0, 0] * xu[0, 0] + xu[1, 0] * xu[1, 0] + xu[2, 0] * xu[2, 0])
+    s1 = math.sqrt(xu[0, 1] * xu[0, 1] + xu[1, 1] * xu[1, 1] + xu[2, 1] * xu[2, 1])
+    return phi, r0, r1, s0, s1
+
+
+@_jit
+def _outward_dot(xu, n):
+    """(x_z x x_theta) / |x_z x x_theta| . n (see PatellofemoralContact._outward)."""
+    m0 = xu[1, 1] * xu[2, 0] - xu[2, 1] * xu[1, 0]
+    m1 = xu[2, 1] * xu[0, 0] - xu[0, 1] * xu[2, 0]
+    m2 = xu[0, 1] * xu[1, 0] - xu[1, 1] * xu[0, 0]
+    nm = math.sqrt(m0 * m0 + m1 * m1 + m2 * m2)
+    return (m0 / nm) * n[0] + (m1 / nm) * n[1] + (m2 / nm) * n[2]
+
+
+@_jit
+def _pf_newton(par, n, u_start, max_iter, descent):
+    """PatellofemoralContact._newton for one facet: returns (u (2,), ok, iterations)."""
+    u = u_start.copy()
+    x = np.empty(3)
+    xu = np.empty((3, 2))
+    xuu = np.empty((3, 2, 2))
+    x1 = np.empty(3)
+    xu1 = np.empty((3, 2))
+    xuu1 = np.empty((3, 2, 2))
+    u1 = np.empty(2)
+    phi, r0, r1, s0, s1 = _groove_eval(par, n, u, x, xu, xuu)
+    for it in range(max_iter + 1):
+        if abs(r0) / s0 < _TOL_TANGENT and abs(r1) / s1 < _TOL_TANGENT and _outward_dot(xu, n) < 0:
+            return u, True, it
+        if it == max_iter:
+            break
+        a00, a01, a11 = _relative_hessian_2x2(n, xuu)
+        if descent:  # shift A to be positive definite: eigenvalues floored at 1e-3 of the largest
+            m = 0.5 * (a00 + a11)
+            d = 0.5 * (a00 - a11)
+            rad = math.sqrt(d * d + a01 * a01)
+            w0, w1 = m - rad, m + rad
+            floor = 1e-3 * max(max(abs(w0), abs(w1)), 1e-12)
+            if a01 == 0.0:
+                a00, a11 = max(a00, floor), max(a11, floor)
+            else:  # unit eigenvector v of w1 (the form without cancellation), A = V max(w, floor) V^T
+                if d >= 0.0:
+                    v0, v1 = w1 - a11, a01
+                else:
+                    v0, v1 = a01, w1 - a00
+                nv = math.sqrt(v0 * v0 + v1 * v1)
+                v0, v1 = v0 / nv, v1 / nv
+                f0, f1 = max(w0, floor), max(w1, floor)
+                # A = f1 v v^T + f0 (I - v v^T)
+                a00 = f0 + (f1 - f0) * v0 * v0
+                a01 = (f1 - f0) * v0 * v1
+                a11 = f0 + (f1 - f0) * v1 * v1
+        du0, du1, ok = _solve_2x2(a00, a01, a01, a11, r0, r1)
+        if not ok:
+            return u, False, it
+        du0, du1 = -du0, -du1
+        lim = max(abs(du0) / _MAX_STEP_THETA, abs(du1) / _MAX_STEP_Z, 1.0)
+        du0, du1 = du0 / lim, du1 / lim
+        m0 = phi if descent else (r0 / s0) ** 2 + (r1 / s1) ** 2
+        step = 1.0
+        accepted = False
+        for _ in range(30):
+            u1[0] = u[0] + step * du0
+            u1[1] = u[1] + step * du1
+            phi1, q0, q1, t0, t1 = _groove_eval(par, n, u1, x1, xu1, xuu1)
+            m1 = phi1 if descent else (q0 / t0) ** 2 + (q1 / t1) ** 2
+            if m1 < m0 or (not descent and m0 < 1e-26) or (descent and abs(m1 - m0) < 1e-17):
+                accepted = True
+                break
+            step *= 0.5
+        if not accepted:
+            return u, False, it
+        u[0], u[1] = u1[0], u1[1]
+        phi, r0, r1, s0, s1 = phi1, q0, q1, t0, t1
+        x, x1 = x1, x  # the accepted iterate's derivatives (swap buffers)
+        xu, xu1 = xu1, xu
+        xuu, xuu1 = xuu1, xuu
+    return u, False, max_iter
+
+
+@_jit
+def _is_convex(par, n, u):
+    """Smallest eigenvalue of [n . x_uu] at u > 0 (a strict local deepest point)."""
+    x = np.empty(3)
+    xu = np.empty((3, 2))
+    xuu = np.empty((3, 2, 2))
+    _point_derivatives_into(par, u[0], u[1], x, xu, xuu)
+    a00, a01, a11 = _relative_hessian_2x2(n, xuu)
+    return _min_eig_2x2(a00, a01, a11) > 0
+
+
+@_jit
+def _pf_find(par, n, warm, has_warm, sample_u, sample_x, max_iter):
+    """The contact point of one facet (see PatellofemoralContact.find_contact_points): Newton from
+    the warm start, else descent then Newton from the cold start; a convex solution preferred.
+    Returns (u, found, iterations, last iterate)."""
+    found = np.empty((3, 2))
+    nf = 0
+    total = 0
+    last = warm.copy()
+    for attempt in range(3):
+        if attempt == 0 and not has_warm:
+            continue
+        if attempt == 0:
+            u0 = warm.copy()
+        else:  # the fitted-domain sample deepest into the facet's half-space (least n . x)
+            best, kb = np.inf, 0
+            for k in range(sample_x.shape[0]):
+                v = sample_x[k, 0] * n[0] + sample_x[k, 1] * n[1] + sample_x[k, 2] * n[2]
+                if v < best:
+                    best, kb = v, k
+            u0 = sample_u[kb].copy()
+        u, ok, it = _pf_newton(par, n, u0, max_iter, attempt == 1)
+        total += it
+        last = u
+        if ok:
+            found[nf, 0], found[nf, 1] = u[0], u[1]
+            nf += 1
+            if _is_convex(par, n, u):
+                break
+    if nf == 0:
+        return last, False, total, last
+    for k in range(nf):
+        if _is_convex(par, n, found[k]):
+            return found[k].copy(), True, total, last
+    return found[0].copy(), True, total, last
+
+
+@_jit
+def _cross3(a, b):
+    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+
+
+@_jit
+def _groove_curvatures(par, x):
+    """Principal curvatures k1 <= k2 and directions of the implicit groove f = rho - P4 at x
+    (PolarQuarticSurface.gradient/hessian and _principal_curvatures, as one kernel)."""
+    dx, dy = x[0] - par[4], x[1] - par[5]
+    rho2 = dx * dx + dy * dy
+    rho = math.sqrt(rho2)
+    _, Pt, Pz, Ptt, Ptz, Pzz = _p4(par, math.atan2(-dy, dx), x[2])
+    g = (dx / rho - Pt * dy / rho2, dy / rho + Pt * dx / rho2, -Pz)
+    r3, r4 = rho2 * rho, rho2 * rho2
+    gt = (dy / rho2, -dx / rho2, 0.0)
+    H = np.zeros((3, 3))
+    H[0, 0] = dy * dy / r3 - Pt * (-2 * dx * dy / r4)
+    H[0, 1] = H[1, 0] = -dx * dy / r3 - Pt * ((dx * dx - dy * dy) / r4)
+    H[1, 1] = dx * dx / r3 - Pt * (2 * dx * dy / r4)
+    for i in range(3):
+        for j in range(3):
+            H[i, j] -= Ptt * gt[i] * gt[j]
+    for i in range(3):
+        H[i, 2] -= Ptz * gt[i]
+    for j in range(3):
+        H[2, j] -= Ptz * gt[j]
+    H[2, 2] -= Pzz
+    gn = math.sqrt(g[0] * g[0] + g[1] * g[1] + g[2] * g[2])
+    nn = (g[0] / gn, g[1] / gn, g[2] / gn)
+    helper = (0.0, 0.0, 1.0) if abs(nn[2]) < 0.9 else (1.0, 0.0, 0.0)
+    c1 = _cross3(nn, helper)
+    l1 = math.sqrt(c1[0] * c1[0] + c1[1] * c1[1] + c1[2] * c1[2])
+    t1 = (c1[0] / l1, c1[1] / l1, c1[2] / l1)
+    t2 = _cross3(nn, t1)
+    T = np.empty((3, 2))
+    for i in range(3):
+        T[i, 0] = t1[i]
+        T[i, 1] = t2[i]
+    S = np.empty((2, 2))  # T^T H T / |g|
+    for a in range(2):
+        for b in range(2):
+            s = 0.0
+            for i in range(3):
+                hi = H[i, 0] * T[0, b] + H[i, 1] * T[1, b] + H[i, 2] * T[2, b]
+                s += T[i, a] * hi
+            S[a, b] = s / gn
+    k, v = np.linalg.eigh(S)
+    d1 = np.empty(3)
+    d2 = np.empty(3)
+    for i in range(3):
+        d1[i] = T[i, 0] * v[0, 0] + T[i, 1] * v[1, 0]
+        d2[i] = T[i, 0] * v[0, 1] + T[i, 1] * v[1, 1]
+    return k, d1, d2
+
+
+@_jit
+def _interp(x, xp, fp):
+    """np.interp for one point (xp increasing; clamped to the end values)."""
+    n = xp.shape[0]
+    if x <= xp[0]:
+        return fp[0]
+    if x >= xp[n - 1]:
+        return fp[n - 1]
+    j = 0
+    while xp[j + 1] <= x:
+        j += 1
+    slope = (fp[j + 1] - fp[j]) / (xp[j + 1] - xp[j])
+    return slope * (x - xp[j]) + fp[j]
+
+
+@_jit
+def _within(theta, z, t0, t1, st, zlo, zhi):
+    lo = _interp(theta, st, zlo)
+    hi = _interp(theta, st, zhi)
+    return theta >= t0 and theta <= t1 and z >= lo and z <= hi
+
+
+@_jit
+def _pf_gap_derivatives(n, x, xu, xuu, J, dJ):
+    """dg/dq (2, nq), d2g/dq2 (2, nq, nq) and dx/dq (2, 3, nq) (see PatellofemoralContact.evaluate)."""
+    nq = J.shape[1]
+    dg = np.empty((2, nq))
+    d2g = np.empty((2, nq, nq))
+    dxq = np.empty((2, 3, nq))
+    dn = np.empty((nq, 3))
+    dxn = np.empty((nq, 3))
+    for c in range(2):
+        nc = (n[c, 0], n[c, 1], n[c, 2])
+        xc = (x[c, 0], x[c, 1], x[c, 2])
+        xn = _cross3(xc, nc)
+        for k in range(nq):
+            dg[c, k] = -((nc[0] * J[0, k] + nc[1] * J[1, k] + nc[2] * J[2, k])
+                         + (xn[0] * J[3, k] + xn[1] * J[4, k] + xn[2] * J[5, k]))
+            w = (J[3, k], J[4, k], J[5, k])
+            dn[k, 0], dn[k, 1], dn[k, 2] = _cross3(w, nc)
+        a00, a01, a11 = _relative_hessian_2x2(n[c], xuu[c])
+        for j in range(nq):
+            b0 = -(dn[j, 0] * xu[c, 0, 0] + dn[j, 1] * xu[c, 1, 0] + dn[j, 2] * xu[c, 2, 0])
+            b1 = -(dn[j, 0] * xu[c, 0, 1] + dn[j, 1] * xu[c, 1, 1] + dn[j, 2] * xu[c, 2, 1])
+            du0, du1, _ = _solve_2x2(a00, a01, a01, a11, b0, b1)
+            for i in range(3):
+                dxq[c, i, j] = xu[c, i, 0] * du0 + xu[c, i, 1] * du1
+            p = _cross3((dxq[c, 0, j], dxq[c, 1, j], dxq[c, 2, j]), nc)
+            q = _cross3(xc, (dn[j, 0], dn[j, 1], dn[j, 2]))
+            dxn[j, 0], dxn[j, 1], dxn[j, 2] = p[0] + q[0], p[1] + q[1], p[2] + q[2]
+        for k in range(nq):
+            for j in range(nq):
+                t1 = dn[j, 0] * J[0, k] + dn[j, 1] * J[1, k] + dn[j, 2] * J[2, k]
+                t2 = nc[0] * dJ[0, k, j] + nc[1] * dJ[1, k, j] + nc[2] * dJ[2, k, j]
+                t3 = xn[0] * dJ[3, k, j] + xn[1] * dJ[4, k, j] + xn[2] * dJ[5, k, j]
+                t4 = J[3, k] * dxn[j, 0] + J[4, k] * dxn[j, 1] + J[5, k] * dxn[j, 2]
+                d2g[c, k, j] = -(t1 + t2 + t3 + t4)
+    return dg, d2g, dxq
 
 
 # ----------------------------------------------------------------------------------------------
@@ -442,6 +787,17 @@ class PatellofemoralContact:
             x, xu, _ = s.point_derivatives(T[keep], Z[keep])
             self._samples.append((np.stack([T[keep], Z[keep]], 1), x, self._outward(xu)))
         self._warm: list[np.ndarray | None] = [None, None]
+        # constants of the compiled kernels (both grooves packed; samples and support rows by offsets)
+        self._par = [s.kernel_parameters for s in self.grooves]
+        self._par2 = np.array(self._par)
+        self._sample_u = np.concatenate([u for u, _, _ in self._samples])
+        self._sample_x = np.concatenate([x for _, x, _ in self._samples])
+        self._sample_off = np.cumsum([0] + [len(u) for u, _, _ in self._samples]).astype(np.int64)
+        self._support_theta = np.concatenate([np.array(s.support_theta_rad, float) for s in self.grooves])
+        self._support_lo = np.concatenate([np.array(s.support_z_min_m, float) for s in self.grooves])
+        self._support_hi = np.concatenate([np.array(s.support_z_max_m, float) for s in self.grooves])
+        self._support_off = np.cumsum([0] + [len(s.support_theta_rad) for s in self.grooves]).astype(np.int64)
+        self._theta_range = np.array([s.theta_range_rad for s in self.grooves], float)
 
     def reset(self):
         """Forget the warm start."""
@@ -508,27 +864,21 @@ class PatellofemoralContact:
         """Groove points (theta, z) whose outward normal is -n, per facet: Newton from the warm
         start; if that fails or lands on a non-convex point, descent from the cold start (the
         deepest fitted sample), then Newton from it; a convex solution is preferred. Raises
-        ContactError if none converges."""
+        ContactError if none converges. (Compiled: :func:`_pf_find`, which is :meth:`_newton`.)"""
         us, total = [], 0
+        normals = np.asarray(normals, float)
         for i in range(2):
-            n = normals[i]
-            found = []
-            starts = ([(self._warm[i], False)] if self._warm[i] is not None else []) + [(None, True), (None, False)]
-            last = None
-            for u0, descent in starts:
-                u0 = self._cold_start(i, n) if u0 is None else u0
-                u, ok, it = self._newton(i, n, np.array(u0, float), max_iter, descent)
-                total += it
-                last = u
-                if ok:
-                    found.append(u)
-                    if self._relative_hessian(i, n, u)[0] > 0:
-                        break
-            if not found:
+            n = np.ascontiguousarray(normals[i])
+            warm = self._warm[i]
+            has_warm = warm is not None
+            u_s, x_s, _ = self._samples[i]
+            u, ok, it, last = _pf_find(self._par[i], n, np.asarray(warm, float) if has_warm else np.zeros(2),
+                                       has_warm, u_s, x_s, max_iter)
+            total += it
+            if not ok:
                 raise ContactError(f"{self.names[i]} patellofemoral contact point not found for facet normal {n}: "
                                    f"Newton stopped at (theta, z) = {last} after {total} iterations")
-            convex = [u for u in found if self._relative_hessian(i, n, u)[0] > 0]
-            us.append(convex[0] if convex else found[0])
+            us.append(u)
         self._warm = [u.copy() for u in us]
         return np.array(us), total
 
@@ -540,46 +890,81 @@ class PatellofemoralContact:
                           + w_k . (dx_j x n + x x dn_j)), dn_j = w_j x n,
         dx_j = x_u du_j with [n . x_uu] du_j = -[dn_j . x_u] (implicit function theorem)."""
         body = state.patella
-        R = body.rotation
-        n = self.facet_normals_body @ R.T
-        p = body.points_to_world(self.facet_points_body)
-        u, iters = self.find_contact_points(n)
-        x = np.empty((2, 3))
-        xu = np.empty((2, 3, 2))
-        xuu = np.empty((2, 3, 2, 2))
-        for i, s in enumerate(self.grooves):
-            x[i], xu[i], xuu[i] = s.point_derivatives(u[i, 0], u[i, 1])
-        gap = np.einsum("ij,ij->i", n, x - p)
-        within = np.array([s.contains(*u[i]) for i, s in enumerate(self.grooves)])
-        curv = np.empty((2, 2))
-        dirs = np.empty((2, 2, 3))
-        for i, s in enumerate(self.grooves):
-            k, d1, d2 = s.principal_curvatures(x[i])
-            curv[i], dirs[i] = k, (d1, d2)
-        dg = d2g = dx = None
-        if derivatives:
-            J = body.jacobian
-            nq = J.shape[1]
-            Jv, Jw = J[:3], J[3:]
-            xn = cross(x, n)  # (2, 3)
-            dg = -(n @ Jv + xn @ Jw)
-            if body.jacobian_derivative is None:
-                raise ContactError("patellofemoral d2g/dq2 needs the patella's jacobian_derivative "
-                                   "(compute the state with derivatives=True, patella=True)")
-            dJ = body.jacobian_derivative  # (6, nq, nq): [:, k, j] = dJ_k/dq_j
-            dn = cross(Jw.T[None, :, :], n[:, None, :])  # (2, nq, 3): dn_j
-            A = np.einsum("ci,ciab->cab", n, xuu)
-            b = -np.einsum("cji,cia->caj", dn, xu)  # (2, 2, nq)
-            du = np.linalg.solve(A, b)
-            dx = np.einsum("cia,caj->cij", xu, du)  # (2, 3, nq)
-            t1 = np.einsum("cji,ik->ckj", dn, Jv)  # dn_j . v_k
-            t2 = np.einsum("ci,ikj->ckj", n, dJ[:3])  # n . dv_k/dq_j
-            t3 = np.einsum("ci,ikj->ckj", xn, dJ[3:])  # dw_k/dq_j . (x x n)
-            dxn = cross(dx.transpose(0, 2, 1), n[:, None, :]) + cross(x[:, None, :], dn)  # (2, nq, 3)
-            t4 = np.einsum("ik,cji->ckj", Jw, dxn)
-            d2g = -(t1 + t2 + t3 + t4)
+        dJ = body.jacobian_derivative
+        if derivatives and dJ is None:
+            raise ContactError("patellofemoral d2g/dq2 needs the patella's jacobian_derivative "
+                               "(compute the state with derivatives=True, patella=True)")
+        has_warm = np.array([w is not None for w in self._warm])
+        warm = np.array([w if w is not None else (0.0, 0.0) for w in self._warm], float)
+        (n, p, u, found, iters, last, x, gap, within, curv, dirs, dg, d2g, dx) = _pf_state(
+            body.rotation, body.translation, body.jacobian, dJ if derivatives else _NO_DJ, derivatives,
+            self.facet_normals_body, self.facet_points_body, self._par2, warm, has_warm, self._sample_u,
+            self._sample_x, self._sample_off, self._theta_range, self._support_theta, self._support_lo,
+            self._support_hi, self._support_off, 40)
+        for i in range(2):
+            if not found[i]:
+                raise ContactError(f"{self.names[i]} patellofemoral contact point not found for facet normal {n[i]}: "
+                                   f"Newton stopped at (theta, z) = {last[i]} after {iters[:i + 1].sum()} "
+                                   "iterations")
+        self._warm = [u[0].copy(), u[1].copy()]
+        if not derivatives:
+            dg = d2g = dx = None
         return PatellofemoralContactState(x, x - gap[:, None] * n, n, gap, u, within, curv, dirs, curv[:, 0] > 0,
-                                          iters, dg, d2g, dx)
+                                          int(iters.sum()), dg, d2g, dx)
+
+
+_NO_DJ = np.zeros((6, 12, 12))
+
+
+@_jit
+def _pf_state(R, t, J, dJ, derivatives, normals_body, points_body, par2, warm, has_warm, sample_u, sample_x,
+              sample_off, theta_range, support_theta, support_lo, support_hi, support_off, max_iter):
+    """PatellofemoralContact.evaluate in one kernel: facet normals and points in F, contact points
+    (warm start, then cold starts), groove point derivatives, gaps, fitted-domain flags, principal
+    curvatures and (with ``derivatives``) the gap derivatives."""
+    n = np.empty((2, 3))
+    p = np.empty((2, 3))
+    for i in range(2):
+        for a in range(3):
+            n[i, a] = normals_body[i, 0] * R[a, 0] + normals_body[i, 1] * R[a, 1] + normals_body[i, 2] * R[a, 2]
+            p[i, a] = (points_body[i, 0] * R[a, 0] + points_body[i, 1] * R[a, 1] + points_body[i, 2] * R[a, 2]) + t[a]
+    u = np.zeros((2, 2))
+    last = np.zeros((2, 2))
+    found = np.zeros(2, np.bool_)
+    iters = np.zeros(2, np.int64)
+    x = np.zeros((2, 3))
+    xu = np.zeros((2, 3, 2))
+    xuu = np.zeros((2, 3, 2, 2))
+    gap = np.zeros(2)
+    within = np.zeros(2, np.bool_)
+    curv = np.zeros((2, 2))
+    dirs = np.zeros((2, 2, 3))
+    nq = J.shape[1]
+    for i in range(2):
+        lo, hi = sample_off[i], sample_off[i + 1]
+        ui, ok, it, li = _pf_find(par2[i], n[i], warm[i], has_warm[i], sample_u[lo:hi], sample_x[lo:hi], max_iter)
+        iters[i] = it
+        last[i, 0], last[i, 1] = li[0], li[1]
+        if not ok:
+            return n, p, u, found, iters, last, x, gap, within, curv, dirs, np.zeros((2, nq)), \
+                np.zeros((2, nq, nq)), np.zeros((2, 3, nq))
+        found[i] = True
+        u[i, 0], u[i, 1] = ui[0], ui[1]
+        _point_derivatives_into(par2[i], ui[0], ui[1], x[i], xu[i], xuu[i])
+        gap[i] = n[i, 0] * (x[i, 0] - p[i, 0]) + n[i, 1] * (x[i, 1] - p[i, 1]) + n[i, 2] * (x[i, 2] - p[i, 2])
+        so, se = support_off[i], support_off[i + 1]
+        within[i] = _within(ui[0], ui[1], theta_range[i, 0], theta_range[i, 1], support_theta[so:se],
+                            support_lo[so:se], support_hi[so:se])
+        k, d1, d2 = _groove_curvatures(par2[i], x[i])
+        for a in range(3):
+            dirs[i, 0, a] = d1[a]
+            dirs[i, 1, a] = d2[a]
+        curv[i, 0], curv[i, 1] = k[0], k[1]
+    if derivatives:
+        dg, d2g, dx = _pf_gap_derivatives(n, x, xu, xuu, J, dJ)
+    else:
+        dg, d2g, dx = np.zeros((2, nq)), np.zeros((2, nq, nq)), np.zeros((2, 3, nq))
+    return n, p, u, found, iters, last, x, gap, within, curv, dirs, dg, d2g, dx
 
 
 # ----------------------------------------------------------------------------------------------

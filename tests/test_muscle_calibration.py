@@ -1,32 +1,81 @@
 import numpy as np
 import pytest
 
-from knee3d.experiments.muscle_calibration import apply_scales, calibrate_muscles, model_torques
+from knee3d.errors import Knee3dError
+from knee3d.experiments.muscle_calibration import (PARAMETER_NAMES, TorqueModel, apply_scales, calibrate_muscles,
+                                                   model_torques)
 from knee3d.muscle_parameters import base_muscle_file, load_muscle_set
 from knee3d.patellofemoral import load_patellofemoral
 
+N = len(PARAMETER_NAMES)
+
+
+@pytest.fixture(scope="module")
+def torque_model(params):
+    return TorqueModel(params, load_muscle_set(base_muscle_file()), load_patellofemoral(), [45.0, 75.0])
+
+
+def test_torque_derivatives_match_resolved_finite_differences(torque_model):
+    """d(torque)/d(scale) from the implicit function theorem at the converged equilibria equals
+    central differences of torques re-solved at perturbed scales (both tasks, two angles)."""
+    x = np.ones(N)
+    x[0], x[4] = 1.1, 0.95  # off the base point, so that the scale bookkeeping is exercised
+    _, trial = torque_model.solve(x)
+    torque_model.accept(trial)
+    J = torque_model.jacobian(trial)
+    h = 1e-4
+    for k in range(N):
+        xp, xm = x.copy(), x.copy()
+        xp[k] += h
+        xm[k] -= h
+        (tp, _), (tm, _) = torque_model.solve(xp), torque_model.solve(xm)
+        for task in J:
+            fd = (tp[task] - tm[task]) / (2 * h)
+            np.testing.assert_allclose(J[task][:, k], fd, rtol=1e-4, atol=1e-3 * np.abs(J[task]).max(),
+                                       err_msg=f"{PARAMETER_NAMES[k]} {task}")
+
+
+def test_warm_started_torques_equal_cold_sweeps(params, torque_model):
+    """Warm starts from another trial point reach the same equilibria as continuation sweeps."""
+    x = np.ones(N)
+    x[1], x[3] = 0.9, 1.05
+    torque_model.accept(torque_model.solve(np.ones(N))[1])
+    warm, _ = torque_model.solve(x, cold_fallback=False)
+    cold, failed = model_torques(params, apply_scales(torque_model.base, x), load_patellofemoral(), [45.0, 75.0])
+    assert failed == 0
+    for task in warm:
+        np.testing.assert_allclose(warm[task], cold[task], rtol=1e-8)
+
 
 @pytest.mark.slow
-def test_calibration_recovers_known_force_scales(params):
-    """Torques made by the model itself with known force scales at 45 deg: the fit from the
-    unscaled muscles recovers the scales (slack-length scales held at 1 by their prior)."""
+def test_calibration_recovers_known_scales(params):
+    """Torques made by the model itself with known scales: the fit from the unscaled muscles
+    recovers them (all residuals vanish; the weak slack prior is switched off by a huge SD)."""
     muscles = load_muscle_set(base_muscle_file())
     pf = load_patellofemoral()
-    truth = np.array([1.15, 0.9, 1.0, 1.0, 1.0, 1.0])
-    angles = np.array([45.0])
+    truth = np.ones(N)
+    truth[:3] = [1.15, 0.9, 1.04]  # extensor and flexor force scales, vasti slack length
+    angles = np.array([30.0, 60.0, 90.0])
     model, failed = model_torques(params, apply_scales(muscles, truth), pf, angles)
     assert failed == 0
-    targets = {t: {"flexion_deg": angles, "mean": model[t], "sd": np.array([5.0])} for t in model}
-    res = calibrate_muscles(params, muscles, pf, targets, angles, max_evaluations=40)
+    targets = {t: {"flexion_deg": angles, "mean": model[t], "sd": np.full(3, 5.0)} for t in model}
+    res = calibrate_muscles(params, muscles, pf, targets, angles, slack_prior_sd=1e6, max_evaluations=30,
+                            start_grid=None)
     assert res.success, res.message
-    np.testing.assert_allclose(res.x[:2], truth[:2], rtol=2e-3)
-    assert res.rms_normalized(res.after) < 0.01 < res.rms_normalized(res.before)
+    assert res.rms_normalized(res.after) < 1e-3 < res.rms_normalized(res.before)
+    np.testing.assert_allclose(res.x[:3], truth[:3], rtol=1e-3)
 
 
 def test_apply_scales_is_a_copy():
     muscles = load_muscle_set(base_muscle_file())
-    scaled = apply_scales(muscles, np.array([2.0, 0.5, 1.1, 1.0, 1.0, 1.0]))
+    x = np.ones(N)
+    x[:4] = [2.0, 0.5, 1.1, 0.9]
+    scaled = apply_scales(muscles, x)
     assert scaled.muscle("VLAT").max_isometric_force == 2.0 * muscles.muscle("VLAT").max_isometric_force
     assert scaled.muscle("BFLH").max_isometric_force == 0.5 * muscles.muscle("BFLH").max_isometric_force
-    assert scaled.muscle("RF").tendon_slack_length == pytest.approx(1.1 * muscles.muscle("RF").tendon_slack_length)
+    assert scaled.muscle("VLAT").tendon_slack_length == pytest.approx(1.1 * muscles.muscle("VLAT").tendon_slack_length)
+    assert scaled.muscle("RF").tendon_slack_length == pytest.approx(0.9 * muscles.muscle("RF").tendon_slack_length)
+    assert scaled.muscle("BFLH").tendon_slack_length == muscles.muscle("BFLH").tendon_slack_length
     assert muscles.muscle("VLAT").max_isometric_force != scaled.muscle("VLAT").max_isometric_force
+    with pytest.raises(Knee3dError, match="scales"):
+        apply_scales(muscles, np.ones(3))

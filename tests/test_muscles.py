@@ -11,7 +11,7 @@ from scipy.optimize import minimize
 
 from knee3d.errors import ParameterError
 from knee3d.kinematics import KneeKinematics
-from knee3d.muscle_parameters import MUSCLE_NAMES, default_muscle_file, load_muscle_set
+from knee3d.muscle_parameters import MUSCLE_NAMES, base_muscle_file, load_muscle_set
 from knee3d.muscles import (HillModel, MusclePaths, cylinder_wrap, ellipsoid_wrap,
                             lenhart_pose_to_q, muscle_generalized_force)
 
@@ -64,7 +64,7 @@ def test_default_file_loads(muscle_set):
      "muscles.RF.tendon_slack_length"),
 ])
 def test_bad_file_raises_parameter_error(tmp_path, old, new, field):
-    text = default_muscle_file().read_text()
+    text = base_muscle_file().read_text()
     assert old in text
     bad = tmp_path / "bad.toml"
     bad.write_text(text.replace(old, new, 1))
@@ -74,7 +74,7 @@ def test_bad_file_raises_parameter_error(tmp_path, old, new, field):
 
 
 def test_missing_muscle(tmp_path):
-    text = default_muscle_file().read_text()
+    text = base_muscle_file().read_text()
     start = text.index("# sart_r")
     end = text.index("# tfl_r")
     bad = tmp_path / "missing.toml"

@@ -26,6 +26,6 @@ if __name__ == "__main__":
     main(["reproduce", "--out", str(tmp)])
     for name in ("torque-angle.png", "forces.png"):
         shutil.copy(tmp / name, OUT / name)
-    shutil.copy(ROOT / "docs" / "calibration-attempt" / "muscles.report.png", OUT / "muscle-calibration.png")
+    shutil.copy(ROOT / "knee3d" / "data" / "muscles.report.png", OUT / "muscle-calibration.png")
     shutil.copy(ROOT / "knee3d" / "data" / "default.report.png", OUT / "calibration.png")
     shutil.rmtree(tmp)

@@ -3,11 +3,20 @@ chosen so that the maximum isometric torque-angle curves match human data.
 
 Targets: the packaged ``isometric-torque-targets.csv`` (Anderson, Madigan & Nussbaum 2007 fit for
 young men, evaluated at 68 kg and 1.77 m), extension and flexion, 0-90 deg. Residuals are
-(model - mean) / SD at the sweep angles. Fitted (``GROUPS``): one scale of max isometric force for
-the extensors and one for the flexors, and one scale of tendon slack length per group (quadriceps,
-hamstrings, gastrocnemii, the others), plus a weak prior keeping each slack-length scale near 1
-(0.02 per SD) since a slack length shifts the whole force-length curve. Only the human torque data
-are fitted: ligament, contact and muscle force patterns are predictions.
+(model - mean) / SD at the sweep angles. Fitted: one scale of max isometric force for the
+extensors and one for the flexors (``FORCE_GROUPS``), and one scale of tendon slack length per
+group (``SLACK_GROUPS``: vasti, rectus femoris, hamstrings, gastrocnemii, the others), with a weak
+prior keeping each slack-length scale near 1 (a change of ``slack_prior_sd`` costs as much as
+one SD at one angle). Only the human torque data are fitted: ligament, contact and muscle force
+patterns are predictions.
+
+The fit is Levenberg-Marquardt with a capped step and the exact Jacobian of the torques: at each
+converged equilibrium, d(torque)/d(parameter) = d(torque)/dz dz/dp with dz/dp from the implicit
+function theorem (solver Jacobian; the muscle parameters enter the residual only through the Hill
+tendon forces F, dR/dp = -dF/dp dL/dq). Each trial re-solves every angle warm-started from the
+last accepted point's equilibria (a continuation sweep for a task where a warm start fails); a
+trial at which some angle still fails is rejected (the step is halved) and counted in the report.
+The fitted muscles are checked at the end by fresh continuation sweeps.
 """
 
 from __future__ import annotations
@@ -18,17 +27,25 @@ from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
-from scipy.optimize import least_squares
 
 from ..equilibrium import SolverOptions
-from ..isometric import EXTENSORS, IsometricKnee, IsometricTask
-from .isometric import isometric_sweep
+from ..errors import ContactError, Knee3dError
+from ..isometric import (EXTENSORS, IsometricKnee, IsometricTask, equilibrium_sensitivity, solve_isometric,
+                         torque_gradient)
+from ..muscles import HillModel, MuscleSolveError
+from .isometric import _failed, isometric_sweep
 
 FORCE_GROUPS = {"extensors": EXTENSORS,
                 "flexors": ("BFSH", "BFLH", "TEN", "MEM", "GASLAT", "GASMED", "GRA", "SAR", "TFL")}
-SLACK_GROUPS = {"quadriceps": EXTENSORS, "hamstrings": ("BFSH", "BFLH", "TEN", "MEM"),
-                "gastrocnemii": ("GASLAT", "GASMED"), "others": ("GRA", "SAR", "TFL")}
-FAILED_PENALTY = 10.0
+SLACK_GROUPS = {"vasti": ("VMED", "VINT", "VLAT"), "rectus_femoris": ("RF",),
+                "hamstrings": ("BFSH", "BFLH", "TEN", "MEM"), "gastrocnemii": ("GASLAT", "GASMED"),
+                "others": ("GRA", "SAR", "TFL")}
+PARAMETER_NAMES = ([f"max_isometric_force_scale_{g}" for g in FORCE_GROUPS]
+                   + [f"tendon_slack_length_scale_{g}" for g in SLACK_GROUPS])
+N_FORCE = len(FORCE_GROUPS)
+LOWER = np.array([0.3] * N_FORCE + [0.7] * len(SLACK_GROUPS))
+UPPER = np.array([3.0] * N_FORCE + [1.5] * len(SLACK_GROUPS))
+TASKS = ("extension", "flexion")
 
 
 @dataclass
@@ -57,25 +74,133 @@ class MuscleCalibrationResult:
             r += list(((v - mean) / sd)[np.isfinite(v)])
         return float(np.sqrt(np.mean(np.square(r))))
 
+    def within_one_sd(self, model: dict) -> dict:
+        """Per task, True where |model - mean| <= SD at the fitted angles."""
+        out = {}
+        for task, v in model.items():
+            t = self.targets[task]
+            mean = np.interp(self.angles, t["flexion_deg"], t["mean"])
+            sd = np.interp(self.angles, t["flexion_deg"], t["sd"])
+            out[task] = np.abs(v - mean) <= sd
+        return out
+
+
+def _group_matrix(groups, names):
+    """(n_groups, n_muscles) 0/1 membership."""
+    return np.array([[n in members for n in names] for members in groups.values()], float)
+
 
 def apply_scales(muscle_set, x):
-    """Muscle set with force scales x[0:2] (FORCE_GROUPS) and slack-length scales x[2:6] (SLACK_GROUPS)."""
-    ms = muscle_set
-    fs = dict(zip(FORCE_GROUPS, x[:2]))
-    ss = dict(zip(SLACK_GROUPS, x[2:6]))
-    new = []
-    for m in ms.muscles:
-        f = next(v for g, v in fs.items() if m.name in FORCE_GROUPS[g])
-        s = next(v for g, v in ss.items() if m.name in SLACK_GROUPS[g])
-        new.append(dataclasses.replace(m, max_isometric_force=m.max_isometric_force * float(f),
-                                       tendon_slack_length=m.tendon_slack_length * float(s)))
-    return dataclasses.replace(ms, muscles=tuple(new))
+    """Muscle set with force scales x[0:2] (FORCE_GROUPS) and slack-length scales x[2:] (SLACK_GROUPS)."""
+    x = np.asarray(x, float)
+    if x.shape != (len(PARAMETER_NAMES),):
+        raise Knee3dError(f"need {len(PARAMETER_NAMES)} scales ({', '.join(PARAMETER_NAMES)}), got {x.shape}")
+    fs = x[:N_FORCE] @ _group_matrix(FORCE_GROUPS, muscle_set.names)
+    ss = x[N_FORCE:] @ _group_matrix(SLACK_GROUPS, muscle_set.names)
+    new = [dataclasses.replace(m, max_isometric_force=m.max_isometric_force * float(f),
+                               tendon_slack_length=m.tendon_slack_length * float(s))
+           for m, f, s in zip(muscle_set.muscles, fs, ss)]
+    return dataclasses.replace(muscle_set, muscles=tuple(new))
+
+
+def tendon_force_parameter_derivatives(hill: HillModel, muscle_set, lengths, activation, rel_step=1e-6):
+    """dF_T/dx (13, n_x) at fixed musculotendon lengths for the calibration scales x (at x = current
+    muscles, i.e. derivatives per unit relative change of each group's F0 or l_Ts): central
+    differences of the vectorized Hill solution (each muscle's F depends only on its own F0, l_Ts)."""
+    names = muscle_set.names
+    groups = [(_group_matrix(FORCE_GROUPS, names), "F0"), (_group_matrix(SLACK_GROUPS, names), "lts")]
+    base = {"F0": hill.F0.copy(), "lts": hill.lts.copy()}
+    cols = []
+    try:
+        for G, attr in groups:
+            dF = np.zeros(len(names))
+            for sgn in (1.0, -1.0):
+                setattr(hill, attr, base[attr] * (1 + sgn * rel_step))
+                dF += sgn * hill.solve(lengths, activation).tendon_force
+                setattr(hill, attr, base[attr])
+            dF /= 2 * rel_step
+            cols += [dF * g for g in G]  # muscles of group g respond to its scale
+    finally:
+        hill.F0, hill.lts = base["F0"], base["lts"]
+    return np.array(cols).T
+
+
+def torque_derivatives(knee: IsometricKnee, result) -> np.ndarray:
+    """d(torque)/dx (n_x,) at a converged equilibrium, x = the calibration scales at the knee's
+    current muscles (implicit function theorem, see the module docstring)."""
+    st = result.state
+    paths = knee.paths.evaluate(st.kinematics, second_order=False)
+    dF = tendon_force_parameter_derivatives(knee.hill, knee.muscle_set, paths.length, st.activation)
+    dR = np.zeros((15, dF.shape[1]))
+    dR[:12] = -(paths.jacobian.T @ dF)  # tau_m = -F dL/dq
+    dz = equilibrium_sensitivity(knee, result, dR)
+    return torque_gradient(knee, result) @ dz
+
+
+class TorqueModel:
+    """Torque-angle curves of both tasks at trial muscle scales x, warm-started from the equilibria
+    of an accepted point (``accept``); a continuation sweep where there are none."""
+
+    def __init__(self, params, muscle_set, pf_geometry, angles, options=SolverOptions(), knee=None):
+        self.base = muscle_set
+        self.knee = knee if knee is not None else IsometricKnee(params, muscle_set, pf_geometry)
+        self.angles = np.asarray(angles, float)
+        self.options = options
+        self.accepted = None  # (x, knee, results per task)
+        self.failed = 0
+
+    def solve(self, x, cold_fallback=True):
+        """(torques per task with NaN where an angle failed, trial) for scales ``x``; ``trial`` can be
+        passed to :meth:`accept` and :meth:`jacobian`. Without ``cold_fallback`` a failed warm
+        start is reported as a failed angle instead of re-sweeping."""
+        x = np.array(x, float)
+        knee = self.knee.with_muscles(apply_scales(self.base, x))
+        out = {}
+        for task in TASKS:
+            t = IsometricTask(task)
+            prev = self.accepted[2][task] if self.accepted is not None else None
+            res = None
+            if prev is not None:
+                res = []
+                for r in prev:
+                    res.append(self._warm(knee, t, r))
+                    if not res[-1].converged and not cold_fallback:  # the trial is rejected anyway
+                        res += [_failed(t, p.flexion_rad, p.z, "not tried: an earlier angle failed")
+                                for p in prev[len(res):]]
+                        break
+                if cold_fallback and not all(r.converged for r in res):
+                    res = None
+            if res is None:
+                res = isometric_sweep(knee, t, self.angles, self.options).results
+            out[task] = res
+        torques = {task: np.array([r.torque_Nm if r.converged else np.nan for r in out[task]]) for task in TASKS}
+        self.failed += sum(int(np.sum(~np.isfinite(v))) for v in torques.values())
+        return torques, (x, knee, out)
+
+    def _warm(self, knee, task, prev):
+        try:
+            return solve_isometric(knee, task, prev.flexion_rad, prev.z, activation=prev.state.activation,
+                                   options=self.options)
+        except (ContactError, MuscleSolveError) as exc:
+            return _failed(task, prev.flexion_rad, prev.z, str(exc))
+
+    def accept(self, trial):
+        self.accepted = trial
+
+    @staticmethod
+    def jacobian(trial):
+        """d(torque)/dx per task (n_angles, n_x) at a trial of :meth:`solve` (NaN rows where it failed).
+        The scales are relative to the base muscles: d/dx_k = (1/x_k) d/d(relative change at x)."""
+        x, knee, results = trial
+        return {task: np.array([torque_derivatives(knee, r) / x if r.converged else np.full(len(x), np.nan)
+                                for r in results[task]]) for task in TASKS}
 
 
 def model_torques(params, muscle_set, pf_geometry, angles, options=SolverOptions()):
+    """Torques (N m) of both tasks at ``angles`` (deg) by continuation sweeps, and the number of failed angles."""
     knee = IsometricKnee(params, muscle_set, pf_geometry)
     out, failed = {}, 0
-    for task in ("extension", "flexion"):
+    for task in TASKS:
         sw = isometric_sweep(knee, IsometricTask(task), angles, options)
         v = np.array([r.torque_Nm if r.converged else np.nan for r in sw.results])
         failed += int(np.sum(~np.isfinite(v)))
@@ -83,39 +208,116 @@ def model_torques(params, muscle_set, pf_geometry, angles, options=SolverOptions
     return out, failed
 
 
-def calibrate_muscles(params, muscle_set, pf_geometry, targets, angles=np.arange(0, 91, 10.0),
-                      slack_prior_sd=0.02, max_evaluations=120, progress: Callable | None = None
-                      ) -> MuscleCalibrationResult:
-    names = [f"max_isometric_force_scale_{g}" for g in FORCE_GROUPS] + \
-            [f"tendon_slack_length_scale_{g}" for g in SLACK_GROUPS]
-    x0 = np.ones(len(names))
-    lo = np.array([0.3, 0.3, 0.85, 0.85, 0.85, 0.85])
-    hi = np.array([3.0, 3.0, 1.15, 1.15, 1.15, 1.15])
-    angles = np.asarray(angles, float)
-    mean = {t: np.interp(angles, targets[t]["flexion_deg"], targets[t]["mean"]) for t in targets}
-    sd = {t: np.interp(angles, targets[t]["flexion_deg"], targets[t]["sd"]) for t in targets}
-    counter = {"n": 0, "failed": 0}
-    t0 = time.perf_counter()
+# Coarse start (stage 1): the scales that move the curves most, on a grid; the best fully converged
+# point starts the Levenberg-Marquardt fit. Local steps from the Lenhart values alone run into angles
+# where the flexion task does not converge (passive quadriceps near slack in deep flexion).
+START_GRID = {"max_isometric_force_scale_extensors": (1.0, 1.3, 1.6, 1.9),
+              "max_isometric_force_scale_flexors": (0.6, 0.8, 1.0),
+              "tendon_slack_length_scale_vasti": (1.0, 1.1, 1.2, 1.3)}
 
-    def fun(x):
-        model, failed = model_torques(params, apply_scales(muscle_set, x), pf_geometry, angles)
-        counter["n"] += 1
-        counter["failed"] += failed
+
+def coarse_start(model: "TorqueModel", cost, grid=START_GRID, progress: Callable | None = None):
+    """(x, cost) of the best grid point of ``grid`` (other scales 1) at which every angle converges."""
+    import itertools
+    idx = [PARAMETER_NAMES.index(n) for n in grid]
+    best = (None, np.inf, None)
+    for n, values in enumerate(itertools.product(*grid.values())):
+        x = np.ones(len(PARAMETER_NAMES))
+        x[idx] = values
+        tq, trial = model.solve(x)
+        c = cost(x, tq)
         if progress:
-            progress(counter["n"])
-        r = [np.where(np.isfinite(model[t]), (model[t] - mean[t]) / sd[t], FAILED_PENALTY) for t in ("extension", "flexion")]
-        return np.concatenate(r + [(x[2:] - 1.0) / slack_prior_sd])
+            progress(n + 1)
+        if np.isfinite(c) and c < best[1]:
+            best = (x, c, trial)
+    return best
 
-    before, _ = model_torques(params, muscle_set, pf_geometry, angles)
-    sol = least_squares(fun, x0, bounds=(lo, hi), diff_step=1e-3, x_scale="jac", max_nfev=max_evaluations,
-                        xtol=1e-5, ftol=1e-5)
-    fitted = apply_scales(muscle_set, sol.x)
+
+def calibrate_muscles(params, muscle_set, pf_geometry, targets, angles=np.arange(0, 91, 10.0),
+                      slack_prior_sd=0.2, max_evaluations=60, progress: Callable | None = None,
+                      x0=None, max_step=0.1, start_grid=START_GRID) -> MuscleCalibrationResult:
+    """Fit the scales (PARAMETER_NAMES) to the torque ``targets`` (load_torque_targets) at ``angles``.
+
+    Start: ``x0`` if given, else the best point of ``start_grid`` (:func:`coarse_start`; ``None``:
+    all scales 1). Then Levenberg-Marquardt with the exact torque Jacobian, steps capped at ``max_step`` per scale (a
+    trust region, halved on rejection) and projected on the bounds LOWER/UPPER. A trial whose warm
+    start fails at some angle is rejected like one that raises the cost. Stops when a step changes
+    no scale by more than 1e-5 or the cost by less than 1e-8 relative, or after ``max_evaluations``.
+    """
+    angles = np.asarray(angles, float)
+    x = np.ones(len(PARAMETER_NAMES)) if x0 is None else np.clip(np.asarray(x0, float), LOWER, UPPER)
+    mean = {t: np.interp(angles, targets[t]["flexion_deg"], targets[t]["mean"]) for t in TASKS}
+    sd = {t: np.interp(angles, targets[t]["flexion_deg"], targets[t]["sd"]) for t in TASKS}
+    model = TorqueModel(params, muscle_set, pf_geometry, angles)
+    t0 = time.perf_counter()
+    prior_rows = np.zeros((len(SLACK_GROUPS), len(x)))
+    prior_rows[:, N_FORCE:] = np.eye(len(SLACK_GROUPS)) / slack_prior_sd
+
+    def residual(x, tq):
+        r = [(tq[t] - mean[t]) / sd[t] for t in TASKS]
+        return np.concatenate(r + [(x[N_FORCE:] - 1.0) / slack_prior_sd])
+
+    def jacobian(trial):
+        d = model.jacobian(trial)
+        return np.concatenate([d[t] / sd[t][:, None] for t in TASKS] + [prior_rows])
+
+    def cost_of(x, tq):
+        r = residual(x, tq)
+        return 0.5 * r @ r if np.all(np.isfinite(r)) else np.inf
+
+    before, trial = model.solve(np.ones(len(x)))
+    x_start = x.copy()
+    if x0 is not None and not np.allclose(x, 1.0):
+        model.accept(trial)
+        _, trial = model.solve(x)
+    elif x0 is None and start_grid:
+        best_x, best_cost, best_trial = coarse_start(model, cost_of, start_grid, progress)
+        if best_x is not None and best_cost < cost_of(x, before):
+            x, trial, x_start = best_x, best_trial, best_x.copy()
+    tq = {t: np.array([r.torque_Nm if r.converged else np.nan for r in trial[2][t]]) for t in TASKS}
+    r = residual(x, tq)
+    if not np.all(np.isfinite(r)):
+        raise Knee3dError("muscle calibration: the starting muscles do not converge at every angle "
+                          f"({int(np.sum(~np.isfinite(r)))} failed); cannot start the fit")
+    model.accept(trial)
+    J = jacobian(trial)
+    cost = 0.5 * r @ r
+    mu, step_cap = 1e-3, max_step
+    evaluations, message, ok = 1, f"stopped after {max_evaluations} evaluations", False
+    while evaluations < max_evaluations:
+        A = J.T @ J
+        g = J.T @ r
+        dx = np.linalg.solve(A + mu * np.diag(np.diag(A) + 1e-12), -g)
+        dx *= min(1.0, step_cap / max(np.abs(dx).max(), 1e-300))
+        x_new = np.clip(x + dx, LOWER, UPPER)
+        tq_new, trial = model.solve(x_new)
+        evaluations += 1
+        if progress:
+            progress(evaluations)
+        r_new = residual(x_new, tq_new)
+        cost_new = 0.5 * r_new @ r_new if np.all(np.isfinite(r_new)) else np.inf
+        if cost_new < cost:
+            step = np.abs(x_new - x).max()
+            decrease = (cost - cost_new) / cost
+            x, r, cost = x_new, r_new, cost_new
+            model.accept(trial)
+            J = jacobian(trial)
+            mu, step_cap = max(mu / 3, 1e-9), min(2 * step_cap, max_step)
+            if step <= 1e-5 or decrease <= 1e-8:
+                message, ok = f"converged after {evaluations} evaluations (last step {step:.1e}, relative cost "\
+                    f"decrease {decrease:.1e})", True
+                break
+        else:
+            mu, step_cap = mu * 4, step_cap / 2
+            if step_cap < 1e-6:
+                message, ok = f"converged after {evaluations} evaluations (no further decrease)", True
+                break
+    fitted = apply_scales(muscle_set, x)
     after, failed_after = model_torques(params, fitted, pf_geometry, angles)
-    return MuscleCalibrationResult(fitted, muscle_set, names, x0, sol.x, angles, targets, before, after,
-                                   counter["n"], counter["failed"], time.perf_counter() - t0,
-                                   bool(sol.success) and failed_after == 0,
-                                   sol.message if failed_after == 0 else
-                                   f"{sol.message}; {failed_after} angles fail at the fitted muscles")
+    if failed_after:
+        ok, message = False, f"{message}; {failed_after} angles fail at the fitted muscles by continuation sweeps"
+    return MuscleCalibrationResult(fitted, muscle_set, list(PARAMETER_NAMES), x_start, x, angles, targets, before, after, evaluations,
+                                   model.failed, time.perf_counter() - t0, ok, message)
 
 
 def write_calibrated_muscles(res: MuscleCalibrationResult, template_path, out_path, targets_name: str):
@@ -157,7 +359,7 @@ def write_calibrated_muscles(res: MuscleCalibrationResult, template_path, out_pa
 def muscle_calibration_report(res: MuscleCalibrationResult, out_name: str, targets_name: str) -> str:
     lines = ["# Muscle calibration report", "", f"- muscle file written: `{out_name}`",
              f"- torque data: `{targets_name}` (Anderson et al. 2007 fit, 68 kg, 1.77 m)",
-             f"- optimizer: scipy least_squares (trf), {res.evaluations} sweep-pair evaluations, {res.seconds:.0f} s; "
+             f"- optimizer: Levenberg-Marquardt with the implicit-function-theorem torque Jacobian, {res.evaluations} trial evaluations (both sweeps), {res.seconds:.0f} s; "
              f"{res.message}", f"- failed solves during the fit (penalized, counted): {res.failed_solves}",
              f"- normalized RMS (model - mean)/SD: before {res.rms_normalized(res.before):.3f}, after "
              f"{res.rms_normalized(res.after):.3f}", "", "| parameter | start | fitted |", "|---|---:|---:|"]

@@ -1,0 +1,114 @@
+"""Speed of sensitivity studies, each figure beside a finite-difference baseline measured in the same run.
+
+    python benchmarks/bench_sensitivity.py [--quick] [--angle 30] [--samples 2]
+
+1. Local sensitivities of every sweep column to all parameters of the packaged spaces
+   (ligaments-contact + muscles: 33 parameters) at one angle of maximum extension: the implicit
+   function theorem (no re-solve) against central finite differences of equilibria re-solved by
+   Newton from the nominal solution (the same step), with the largest difference between the two.
+2. Throughput of a Morris study (ligaments-contact, r trajectories, 0-90 deg in 10 deg steps): equilibria solved
+   per second with 1 and 2 dask workers (local cluster, one thread per worker), against the same
+   samples solved with scipy.optimize.root (hybr, finite-difference Jacobian, same start, same scaled
+   residual; see bench_isometric.py) on the same workers.
+
+The machine has 2 cores: with 2 workers nothing else should run (the load average is printed).
+"""
+
+import argparse
+import os
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from knee3d.experiments.sensitivity.local import fd_sensitivities, local_sensitivities
+from knee3d.experiments.sensitivity.model import ModelParameters
+from knee3d.experiments.sensitivity.runner import StudySpec, local_cluster, run_study
+from knee3d.experiments.sensitivity.solve import nominal_solution
+from knee3d.experiments.sensitivity.space import resolve_space_path, space_from_dict
+
+
+def combined_space(model):
+    import tomllib
+    entries = []
+    for name in ("ligaments-contact", "muscles"):
+        entries += tomllib.loads(resolve_space_path(name).read_text())["parameters"]
+    return space_from_dict({"parameters": entries}, model)
+
+
+def bench_local(model, angle):
+    space = combined_space(model)
+    nominal = nominal_solution(model, "extension", (angle,))
+    ift = local_sensitivities(model, space, nominal)
+    fd = fd_sensitivities(model, space, nominal)
+    a, b = ift.derivative[:, 0], fd.derivative[:, 0]
+    scale = np.nanmax(np.abs(b), axis=0)
+    ok = scale > 1e-6
+    diff = np.nanmax(np.abs(a - b)[:, ok] / scale[ok])
+    n = space.dimension
+    print(f"local sensitivities, {n} parameters x {len(ift.columns)} columns at {angle:g} deg (extension):")
+    print(f"  implicit function theorem: {ift.seconds:.2f} s ({ift.seconds / n * 1e3:.0f} ms per parameter, "
+          f"{ift.evaluations} residual evaluations, no solve)")
+    print(f"  FD of re-solved equilibria: {fd.seconds:.2f} s ({fd.seconds / n * 1e3:.0f} ms per parameter, "
+          f"{2 * n} Newton solves, {fd.notes['newton_iterations']} iterations)  -> IFT {fd.seconds / ift.seconds:.1f}x")
+    print(f"  largest |IFT - FD| / column scale: {diff:.1e}")
+    t = time.perf_counter()
+    for _ in range(10):
+        model.build()
+    build = (time.perf_counter() - t) / 10
+    print(f"  both build 2 perturbed knees per parameter: {2 * n} x {build * 1e3:.1f} ms = {2 * n * build:.2f} s of "
+          "each figure")
+
+
+def bench_throughput(model, samples, workers_list):
+    from dask.distributed import Client
+    space = space_from_dict({"parameters": __import__("tomllib").loads(
+        resolve_space_path("ligaments-contact").read_text())["parameters"]}, model)
+    angles = tuple(float(a) for a in range(0, 91, 10))  # the extension sweep of the judged study
+    nominal = nominal_solution(model, "extension", angles)
+    root = Path(tempfile.mkdtemp(prefix="knee3d-bench-"))
+    print(f"throughput, Morris on ligaments-contact ({space.dimension} parameters, r = {samples}: "
+          f"{samples * (space.dimension + 1)} samples x {len(angles)} angles):")
+    try:
+        for w in workers_list:
+            cluster = local_cluster(w)
+            client = Client(cluster)
+            client.run(lambda: __import__("knee3d.experiments.sensitivity.solve"))  # imports done
+            try:
+                line = []
+                for solver in ("newton", "hybr"):
+                    spec = StudySpec("morris", "extension", angles, samples=samples, solver=solver)
+                    run = run_study(model, space, spec, root / f"{solver}-{w}", client=client, nominal=nominal,
+                                    progress=False)
+                    n = run.computed * len(angles)
+                    ok = sum(r["converged"] is True for rows in run.rows.values() for r in rows)
+                    line.append((solver, n / run.seconds, run.seconds, ok, n))
+                (_, r1, t1, ok1, n1), (_, r2, t2, ok2, n2) = line
+                print(f"  {w} worker(s): Newton, exact Jacobian {r1:.1f} solves/s ({t1:.1f} s, {ok1}/{n1} converged)"
+                      f" | scipy hybr FD-Jacobian {r2:.1f} solves/s ({t2:.1f} s, {ok2}/{n2} converged)"
+                      f"  -> {r1 / r2:.1f}x")
+            finally:
+                client.close()
+                cluster.close()
+    finally:
+        shutil.rmtree(root, ignore_errors=True)
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--quick", action="store_true", help="one worker count only")
+    ap.add_argument("--angle", type=float, default=30.0, help="angle of the local benchmark, deg")
+    ap.add_argument("--samples", type=int, default=2, help="Morris trajectories of the throughput benchmark")
+    args = ap.parse_args()
+    model = ModelParameters.load()
+    print(f"load average at start: {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
+    t = time.perf_counter()
+    bench_local(model, args.angle)
+    bench_throughput(model, args.samples, (1,) if args.quick else (1, 2))
+    print(f"load average at end: {os.getloadavg()[0]:.2f}; total {time.perf_counter() - t:.0f} s")
+
+
+if __name__ == "__main__":
+    main()

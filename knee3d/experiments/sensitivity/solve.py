@@ -1,0 +1,254 @@
+"""Equilibria of perturbed models: the nominal sweep every study starts from, and one sample's
+solves.
+
+A study first runs the ordinary continuation sweep (``isometric_sweep``) with the nominal
+parameters. Every sample is then solved angle by angle from the nominal solution at that angle
+(parameter continuation, not angle continuation), with the nominal activation (the agonist set,
+including TFL's classification, is held fixed across samples, as in the derivatives), and with the
+inner solvers' warm starts reset to the nominal state: a sample's result is then a function of its
+parameters only, whatever process solves it and whatever it solved before. If the direct solve
+fails, the parameters are moved from nominal to the sample's values in steps (halving on failure,
+down to 1/64); a sample that still fails is a row with its status and message.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ...equilibrium import SolverOptions
+from ...errors import Knee3dError, ParameterError
+from ...isometric import (FLEXION, KAPPA_GAP, KAPPA_LENGTH, IsometricKnee, IsometricResult, IsometricTask,
+                          solve_isometric)
+from ...muscles import MuscleSolveError
+from ..columns import isometric_columns
+from ..isometric import isometric_sweep
+from .model import ModelParameters, set_warm_state, warm_state
+
+UNLOADED_IDX = np.array([0, 1, 2, 3, 4, 14])  # tibial unknowns + pad force (patella unloaded)
+QUADRICEPS = ("RF", "VMED", "VINT", "VLAT")
+SOLVERS = ("newton", "hybr")
+MIN_CONTINUATION_STEP = 1.0 / 64
+_FAILURES = (Knee3dError, MuscleSolveError, np.linalg.LinAlgError, FloatingPointError)
+
+# bookkeeping columns of a sweep row: stored, but not outputs of a sensitivity study
+_NOT_OUTPUTS = ("flexion_deg", "converged", "status", "iterations", "residual_norm")
+
+
+def is_output_column(name: str) -> bool:
+    return not (name in _NOT_OUTPUTS or "_residual_" in name or name.endswith("_activation"))
+
+
+def patella_pose_dependent(name: str) -> bool:
+    """Columns that, with an unloaded patella, follow its kinematic seat rather than statics."""
+    return (name.startswith(("patella_", "pf_", "pfl_"))
+            or any(name.startswith(f"mus_{m}_") and not name.endswith("_N") for m in QUADRICEPS))
+
+
+@dataclass
+class NominalSolution:
+    """The nominal sweep: per angle the unknowns z (15), the activation, whether the patella was
+    unloaded, the inner solvers' warm starts at z and the row of sweep columns."""
+
+    task: str
+    angles_deg: np.ndarray
+    z: np.ndarray
+    activation: np.ndarray
+    unloaded: np.ndarray
+    warm: list
+    rows: list
+    columns: list = field(default_factory=list)
+
+    @property
+    def output_columns(self) -> list[str]:
+        return [c for c in self.columns if is_output_column(c)]
+
+
+def nominal_solution(model: ModelParameters, task: str, angles_deg, progress=None,
+                     options: SolverOptions = SolverOptions()) -> NominalSolution:
+    """Solve the nominal sweep; a study needs every angle converged (ParameterError otherwise)."""
+    knee = model.build()
+    t = IsometricTask(task)
+    angles = np.asarray(angles_deg, float)
+    sweep = isometric_sweep(knee, t, angles, options=options, progress=progress)
+    bad = [f"{a:g}" for a, r in zip(angles, sweep.results) if not r.converged]
+    if bad:
+        msg = "; ".join(f"{a:g} deg: {r.message}" for a, r in zip(angles, sweep.results) if not r.converged)
+        raise Knee3dError(f"the nominal {task} sweep did not converge at {', '.join(bad)} deg, so no study can "
+                          f"start there; choose other angles ({msg})")
+    z = np.array([r.z for r in sweep.results])
+    act = np.array([r.state.activation for r in sweep.results])
+    unloaded = np.array([bool(r.patella_unloaded) for r in sweep.results])
+    warm = []
+    for i, a in enumerate(angles):
+        knee.evaluate(z[i], math.radians(a), act[i], derivatives=False)  # inner solvers at z
+        warm.append(warm_state(knee))
+    rows = [isometric_columns(knee, r) for r in sweep.results]
+    columns = list(rows[0])
+    for r in rows[1:]:
+        columns += [k for k in r if k not in columns]
+    return NominalSolution(task, angles, z, act, unloaded, warm, rows, columns)
+
+
+def row_at(knee: IsometricKnee, task: IsometricTask, flexion_rad: float, z, activation, unloaded=False,
+           status="fixed_z", with_residual=False):
+    """The sweep row of the state at unknowns z (not solved: the residual is whatever it is);
+    with ``with_residual`` also the residual (15,)."""
+    r, _, st = knee.evaluate(z, flexion_rad, activation, derivatives=False, details=True)
+    torque = float(task.sign * (st.tau_pad[FLEXION] + st.tau_gravity[FLEXION]))
+    res = _result(knee, task, flexion_rad, z, r, True, status, "", 0, torque, st, unloaded)
+    row = isometric_columns(knee, res)
+    return (r, row) if with_residual else row
+
+
+def _result(knee, task, flexion_rad, z, r, converged, status, message, iterations, torque, state, unloaded):
+    fin = bool(np.all(np.isfinite(r)))
+    return IsometricResult(
+        task=task, flexion_rad=float(flexion_rad), z=np.array(z, float), q=knee.q_from_z(z, flexion_rad),
+        converged=converged, status=status, message=message, iterations=iterations, residual=r,
+        residual_norm=float(np.linalg.norm(knee.scale * r)) if fin else float("inf"),
+        tibia_force_residual_N=float(np.abs(r[0:3]).max()), tibia_moment_residual_Nm=float(np.abs(r[3:6]).max()),
+        patella_force_residual_N=float(np.abs(r[6:9]).max()), patella_moment_residual_Nm=float(np.abs(r[9:12]).max()),
+        gap_residual_m=float(np.abs(r[12:14]).max() / KAPPA_GAP), length_residual_m=float(abs(r[14]) / KAPPA_LENGTH),
+        jacobian_condition=float("nan"), torque_Nm=torque, state=state, patella_unloaded=unloaded)
+
+
+# ----------------------------------------------------------------------------------------------
+# one sample
+
+@dataclass
+class StudyContext:
+    """What a worker needs to solve samples: the nominal model and its sweep, the solver."""
+
+    key: str
+    model: ModelParameters
+    nominal: NominalSolution
+    solver: str = "newton"
+    options: SolverOptions = SolverOptions()
+
+
+def _solve_newton(knee, values, ctx, i):
+    """Direct solve from the nominal solution, then parameter continuation. Returns
+    (knee, result, note)."""
+    nom = ctx.nominal
+    task = IsometricTask(nom.task)
+    phi = math.radians(nom.angles_deg[i])
+    set_warm_state(knee, nom.warm[i])
+    res = solve_isometric(knee, task, phi, nom.z[i], activation=nom.activation[i], options=ctx.options)
+    if res.converged:
+        return knee, res, "direct"
+    first = res
+    base = {p: ctx.model.get_value(p) for p in values}
+    t, z, warm, step, steps = 0.0, nom.z[i], nom.warm[i], 0.5, 0
+    while step >= MIN_CONTINUATION_STEP:
+        t_try = min(1.0, t + step)
+        k = ctx.model.with_values({p: base[p] + t_try * (v - base[p]) for p, v in values.items()}).build()
+        set_warm_state(k, warm)
+        r = solve_isometric(k, task, phi, z, activation=nom.activation[i], options=ctx.options)
+        steps += 1
+        if r.converged:
+            t, z, warm = t_try, r.z, warm_state(k)
+            if t_try == 1.0:
+                return k, r, f"parameter continuation ({steps} steps)"
+        else:
+            step *= 0.5
+    first.message = (f"direct solve failed ({first.message}); parameter continuation from the nominal values "
+                     f"stalled at {t:.3f} of the way")
+    return knee, first, "failed"
+
+
+def _solve_hybr(knee, values, ctx, i):
+    """Baseline: scipy.optimize.root (hybr, finite-difference Jacobian) on the scaled residual from
+    the nominal solution (the tibial sub-system where the nominal patella is unloaded)."""
+    from scipy.optimize import root
+    nom = ctx.nominal
+    task = IsometricTask(nom.task)
+    phi = math.radians(nom.angles_deg[i])
+    act = nom.activation[i]
+    set_warm_state(knee, nom.warm[i])
+    unloaded = bool(nom.unloaded[i])
+    z0 = nom.z[i].copy()
+    idx = UNLOADED_IDX if unloaded else np.arange(15)
+    scale = knee.scale[:len(idx)] if unloaded else knee.scale
+    n_eq = 6 if unloaded else 15
+
+    def f(y):
+        z = z0.copy()
+        z[idx] = y
+        return scale * knee.evaluate(z, phi, act, derivatives=False)[0][:n_eq]
+
+    sol = root(f, z0[idx], method="hybr", options={"xtol": 1e-12})
+    z = z0.copy()
+    z[idx] = sol.x
+    r, _, st = knee.evaluate(z, phi, act, derivatives=False, details=True)
+    if unloaded:
+        r = np.concatenate([r[:6], np.zeros(9)])
+        opts = ctx.options
+        ok = bool(np.all(np.abs(r[:3]) <= opts.force_tol_N) and np.all(np.abs(r[3:6]) <= opts.moment_tol_Nm))
+    else:
+        ok = knee.converged(r, ctx.options)
+    torque = float(task.sign * (st.tau_pad[FLEXION] + st.tau_gravity[FLEXION]))
+    res = _result(knee, task, phi, z, r, ok, "converged" if ok else "hybr_failed",
+                  "hybr" if ok else f"hybr: {sol.message}", int(sol.nfev), torque, st, unloaded)
+    return knee, res, "hybr"
+
+
+def solve_sample(ctx: StudyContext, sample: int, values: dict) -> list[dict]:
+    """Rows (one per angle) of one sample: the sweep columns plus sample, status and message. The
+    perturbed knee is built once and solved at every angle (inner warm starts reset per angle)."""
+    nom = ctx.nominal
+    rows = []
+    t0 = time.perf_counter()
+    try:
+        knee = ctx.model.with_values(values).build()
+    except ParameterError as exc:
+        return [_failed_row(sample, a, "invalid_parameters", str(exc)) for a in nom.angles_deg]
+    build = time.perf_counter() - t0
+    solver = _solve_hybr if ctx.solver == "hybr" else _solve_newton
+    for i, a in enumerate(nom.angles_deg):
+        t0 = time.perf_counter()
+        try:
+            k, res, note = solver(knee, values, ctx, i)
+            row = isometric_columns(k, res)
+            row["patella_unloaded"] = bool(res.patella_unloaded)
+            row["start"] = note
+            row["message"] = res.message
+        except _FAILURES as exc:
+            row = _failed_row(sample, a, "error", f"{type(exc).__name__}: {exc}")
+        row["sample"] = sample
+        row["flexion_deg"] = float(a)
+        row["solve_time_s"] = time.perf_counter() - t0 + build / len(nom.angles_deg)
+        rows.append(row)
+    return rows
+
+
+def _failed_row(sample, angle, status, message):
+    return {"sample": sample, "flexion_deg": float(angle), "converged": False, "status": status, "message": message}
+
+
+# ----------------------------------------------------------------------------------------------
+# per-process registry (each worker receives a study once, through a dask worker plugin)
+
+_STUDIES: dict[str, StudyContext] = {}
+
+
+def register_study(ctx: StudyContext) -> None:
+    _STUDIES[ctx.key] = ctx
+
+
+def unregister_study(key: str) -> None:
+    _STUDIES.pop(key, None)
+
+
+def run_batch(key: str, batch: list) -> list[dict]:
+    """Solve ``batch`` = [(sample index, {path: value}), ...] of the registered study ``key``."""
+    ctx = _STUDIES.get(key)
+    if ctx is None:
+        raise Knee3dError(f"study {key[:12]} is not registered in this process (worker plugin missing)")
+    rows = []
+    for sample, values in batch:
+        rows += solve_sample(ctx, sample, values)
+    return rows
