@@ -12,23 +12,29 @@ Figures (median of repeats, one core, compiled kernels already cached):
 * a 91-angle sweep (0-90 deg, continuation, ``isometric_sweep``) and the same 91 angles solved by
   scipy hybr, each from the previous angle's scipy solution (secant predictor as the sweep),
   with the activation of the Newton sweep at that angle.
-The load average is printed: on a busy machine the figures are not comparable.
+The load average is printed: on a busy machine the figures are not comparable. BLAS/LAPACK run
+single-threaded (``OPENBLAS_NUM_THREADS=1`` unless set): the benchmark is for one core, and on
+2 shared cores OpenBLAS's threads make the small dense solves many times slower.
 """
 
-import argparse
 import os
-import statistics
-import time
 
-import numpy as np
-from scipy.optimize import root
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):  # before numpy loads
+    os.environ.setdefault(_var, "1")
 
-from knee3d import load_parameters
-from knee3d.experiments.isometric import isometric_sweep, solve_first_angle
-from knee3d.isometric import IsometricKnee, IsometricTask, solve_isometric
-from knee3d.muscle_parameters import load_muscle_set
-from knee3d.patellofemoral import load_patellofemoral
-from knee3d.equilibrium import SolverOptions
+import argparse  # noqa: E402
+import statistics  # noqa: E402
+import time  # noqa: E402
+
+import numpy as np  # noqa: E402
+from scipy.optimize import root  # noqa: E402
+
+from knee3d import load_parameters  # noqa: E402
+from knee3d.experiments.isometric import isometric_sweep, solve_first_angle  # noqa: E402
+from knee3d.isometric import IsometricKnee, IsometricTask, solve_isometric  # noqa: E402
+from knee3d.muscle_parameters import load_muscle_set  # noqa: E402
+from knee3d.patellofemoral import load_patellofemoral  # noqa: E402
+from knee3d.equilibrium import SolverOptions  # noqa: E402
 
 
 def median_time(fn, n):
@@ -111,7 +117,8 @@ def main():
     t0 = time.perf_counter()
     knee = IsometricKnee(load_parameters(), load_muscle_set(), load_patellofemoral())
     print(f"knee3d isometric benchmarks (median of repeats; load average {os.getloadavg()[0]:.2f} on "
-          f"{os.cpu_count()} cores; building the knee took {time.perf_counter() - t0:.2f} s)")
+          f"{os.cpu_count()} cores; OPENBLAS_NUM_THREADS={os.environ['OPENBLAS_NUM_THREADS']}; building the knee "
+          f"took {time.perf_counter() - t0:.2f} s)")
     for name in tasks:
         task = IsometricTask(name)
         base = solve_first_angle(knee, task, np.radians(44.0))

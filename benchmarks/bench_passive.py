@@ -6,18 +6,24 @@
 Figures: one warm-started passive equilibrium (Newton with the exact Jacobian, started from the
 solution at a neighbouring angle 1 deg away), the same solve with scipy.optimize.root (MINPACK
 hybr, finite-difference Jacobian, same start and same scaled residual), one residual+Jacobian
-evaluation, and a 0-90 deg passive sweep at 1 deg steps (91 angles, continuation).
+evaluation, and a 0-90 deg passive sweep at 1 deg steps (91 angles, continuation). BLAS/LAPACK run
+single-threaded (``OPENBLAS_NUM_THREADS=1`` unless set): the figures are for one core.
 """
 
-import argparse
-import statistics
-import time
+import os
 
-import numpy as np
-from scipy.optimize import root
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):  # before numpy loads
+    os.environ.setdefault(_var, "1")
 
-from knee3d import PassiveKnee, TibialLoad, load_parameters, passive_path, solve_equilibrium
-from knee3d.equilibrium import FREE
+import argparse  # noqa: E402
+import statistics  # noqa: E402
+import time  # noqa: E402
+
+import numpy as np  # noqa: E402
+from scipy.optimize import root  # noqa: E402
+
+from knee3d import PassiveKnee, TibialLoad, load_parameters, passive_path, solve_equilibrium  # noqa: E402
+from knee3d.equilibrium import FREE  # noqa: E402
 
 PRELOAD = TibialLoad(compression_N=20.0)
 SCALE = np.array([1, 1, 1, 20, 20])
@@ -38,7 +44,8 @@ def main():
     args = ap.parse_args()
     rep = 5 if args.quick else 30
     knee = PassiveKnee(load_parameters())
-    print("knee3d passive-knee benchmarks (median of repeats)")
+    print(f"knee3d passive-knee benchmarks (median of repeats; load average {os.getloadavg()[0]:.2f} on "
+          f"{os.cpu_count()} cores; OPENBLAS_NUM_THREADS={os.environ['OPENBLAS_NUM_THREADS']})")
     for deg in (30.0, 60.0):
         phi = np.radians(deg)
         start = solve_equilibrium(knee, np.radians(deg - 1.0), PRELOAD).q[FREE]

@@ -133,25 +133,9 @@ class TibiofemoralContact:
         if not (ok[0] and ok[1]):
             i = int(np.flatnonzero(~ok)[0])
             raise ContactError(f"{self.names[i]} tibiofemoral contact point not found: Newton stopped after "
-                               f"{it} iterations at x = {x[i]} m with residual {res[i]:.3e}")
+                               f"{it} iterations at x = [{' '.join(f'{v:.8g}' for v in x[i])}] m with residual "
+                               f"{res[i]:.3e}")
         self._warm = [x[0].copy(), x[1].copy()]
-
-    def _cold_start(self, i, normal):
-        pts, nrm = self._samples[i]
-        return pts[np.argmax(nrm @ (-normal))]
-
-    def _project(self, x, sweeps=3):
-        st = self._stack
-        return _tf_project(np.array(x, float), st.A, st.b, st.c, sweeps)
-
-    def _newton(self, n, x, max_iter):
-        """Newton on (x, mu) for both compartments together (compiled: :func:`_tf_newton`)."""
-        st = self._stack
-        x, mu, it, ok, res, singular = _tf_newton(np.ascontiguousarray(n, dtype=float), np.array(x, float), st.A, st.b,
-                                                  st.c, st.hessian(), int(max_iter))
-        if singular:
-            raise np.linalg.LinAlgError("Singular matrix")
-        return x, mu, it, ok, res
 
     # ------------------------------------------------------------------------------------------
     def evaluate(self, tibia: BodyState, derivatives: bool = True, details: bool = True) -> ContactState:
@@ -215,7 +199,7 @@ def _tf_project(x, A, b, c, sweeps):
 
 @_jit
 def _tf_newton(n, x, A, b, c, H, max_iter):
-    """TibiofemoralContact._newton: Newton on n + mu grad f(x) = 0, f(x) = 0 for both compartments
+    """Newton on n + mu grad f(x) = 0, f(x) = 0 (x projected on the surface) for both compartments
     together (a compartment that converged is frozen; stops when all converged, at ``max_iter`` or
     when a multiplier turns non-positive). Returns (x, mu, iterations, ok, residual, singular)."""
     m = x.shape[0]

@@ -34,7 +34,7 @@ import numpy as np
 
 from .equilibrium import SEATED_GRAVITY, PassiveKnee, SolverOptions, newton_solve
 from .errors import ContactError, Knee3dError
-from .kinematics import FLEXION, NQ, BodyState, point_jacobians, wrench_generalized_force
+from .kinematics import FLEXION, NQ, point_jacobians, wrench_generalized_force
 from .ligaments import LigamentSet
 from .muscles import HillModel, MusclePaths, MuscleSolveError
 from .patellofemoral import PatellofemoralContact
@@ -163,6 +163,19 @@ class IsometricKnee:
         new.muscle_set = muscle_set
         new.hill = HillModel(muscle_set)
         return new
+
+    def warm_state(self):
+        """A copy of the inner solvers' warm starts (muscle wrap paths, patellofemoral and
+        tibiofemoral contact points), which start from their last solution."""
+        return (copy.deepcopy(self.paths._warm), [None if w is None else w.copy() for w in self.pf._warm],
+                [None if w is None else w.copy() for w in self.passive.contact._warm])
+
+    def set_warm_state(self, state) -> None:
+        """Restore warm starts taken by :meth:`warm_state` (results then do not depend on what was solved before)."""
+        paths, pf, tf = state
+        self.paths._warm = copy.deepcopy(paths)
+        self.pf._warm = [None if w is None else w.copy() for w in pf]
+        self.passive.contact._warm = [None if w is None else w.copy() for w in tf]
 
     # ------------------------------------------------------------------------------------------
     def activation(self, task: IsometricTask, moment_arms_flexion: np.ndarray) -> np.ndarray:

@@ -907,7 +907,7 @@ def _ellipsoid_damped(th, p1, p2, D, W, N, max_iter=100, tol=1e-13):
     shape = th.shape
     pb = _DampedProblem(th, p1, p2, D, W, N)
     F, g, H = pb.F, pb.g, pb.H
-    lam0, lam_max = _extreme_eigenvalues(H)
+    lam0, lam_max = _extreme_eigenvalues(H, True)
     mu = max(0.0, -1.1 * lam0) + 1e-6 * lam_max
     for _ in range(max_iter):
         if np.max(np.abs(g)) < tol:
@@ -921,7 +921,7 @@ def _ellipsoid_damped(th, p1, p2, D, W, N, max_iter=100, tol=1e-13):
             F, g, H = pb.F, pb.g, pb.H
             mu = mu * 0.2 if ratio > 0.5 else mu
             # the smallest eigenvalue matters only when H is not positive definite (else mu stays)
-            lam0 = 1.0 if pb.positive_definite() else _extreme_eigenvalues(H)[0]
+            lam0 = 1.0 if pb.positive_definite() else _extreme_eigenvalues(H, False)[0]
             mu = max(mu, -1.1 * lam0, 0.0)
         else:
             if smax < 1e-15:
@@ -965,9 +965,10 @@ class _DampedProblem:
 
 
 @_jit
-def _extreme_eigenvalues(H):
-    """Smallest and largest eigenvalue of the symmetric matrix H: Householder reduction to
-    tridiagonal form, then bisection on Sturm counts (no LAPACK: its threads hurt at this size)."""
+def _extreme_eigenvalues(H, largest):
+    """Smallest (and, with ``largest``, largest) eigenvalue of the symmetric matrix H: Householder
+    reduction to tridiagonal form (lower triangle), then bisection on Sturm counts. (No LAPACK:
+    its threads cost more than the work at this size.)"""
     A = H.copy()
     n = A.shape[0]
     v = np.empty(n)
@@ -980,57 +981,54 @@ def _extreme_eigenvalues(H):
         if xn == 0.0:
             continue
         alpha = -xn if A[k + 1, k] >= 0.0 else xn
-        vn = 0.0
         for i in range(k + 1, n):
             v[i] = A[i, k]
         v[k + 1] -= alpha
+        vn = 0.0
         for i in range(k + 1, n):
             vn += v[i] * v[i]
         vn = math.sqrt(vn)
         for i in range(k + 1, n):
             v[i] /= vn
         # A22 <- (I - 2 v v^T) A22 (I - 2 v v^T) = A22 - 2 (v q^T + q v^T), q = p - (v.p) v, p = A22 v
+        for i in range(k + 1, n):
+            p[i] = 0.0
+        for i in range(k + 1, n):  # p = A22 v from the lower triangle
+            t = A[i, i] * v[i]
+            for j in range(k + 1, i):
+                t += A[i, j] * v[j]
+                p[j] += A[i, j] * v[i]
+            p[i] += t
         K = 0.0
         for i in range(k + 1, n):
-            t = 0.0
-            for j in range(k + 1, n):
-                t += A[i, j] * v[j]
-            p[i] = t
-            K += v[i] * t
+            K += v[i] * p[i]
         for i in range(k + 1, n):
             p[i] -= K * v[i]
         for i in range(k + 1, n):
-            for j in range(k + 1, n):
+            for j in range(k + 1, i + 1):
                 A[i, j] -= 2.0 * (v[i] * p[j] + p[i] * v[j])
         A[k + 1, k] = alpha
-        A[k, k + 1] = alpha
     d = np.empty(n)
     e2 = np.zeros(n)
     for i in range(n):
         d[i] = A[i, i]
     for i in range(1, n):
         e2[i] = A[i, i - 1] * A[i, i - 1]
-    # Gershgorin bounds
-    lo, hi = np.inf, -np.inf
+    lo, hi = np.inf, -np.inf  # Gershgorin bounds
     for i in range(n):
-        r = 0.0
-        if i > 0:
-            r += abs(A[i, i - 1])
-        if i < n - 1:
-            r += abs(A[i + 1, i])
+        r = (abs(A[i, i - 1]) if i > 0 else 0.0) + (abs(A[i + 1, i]) if i < n - 1 else 0.0)
         lo = min(lo, d[i] - r)
         hi = max(hi, d[i] + r)
     scale = max(abs(lo), abs(hi))
-    out = np.empty(2)
-    for which in range(2):  # which = 0: smallest (index 0), 1: largest (index n - 1)
+    out = np.full(2, np.nan)
+    for which in range(2 if largest else 1):  # eigenvalue index 0 (smallest) or n - 1 (largest)
         target = 0 if which == 0 else n - 1
         a, b = lo, hi
         for _ in range(200):
             if b - a <= 2.0 * _EPS * scale:
                 break
             sigma = 0.5 * (a + b)
-            # number of eigenvalues < sigma (Sturm count of T - sigma I)
-            count = 0
+            count = 0  # eigenvalues below sigma: negative pivots of T - sigma I (Sturm)
             q = 1.0
             for i in range(n):
                 q = (d[i] - sigma) - (e2[i] / q if i > 0 else 0.0)

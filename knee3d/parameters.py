@@ -135,6 +135,14 @@ class KneeParameters:
         _validate(new, new.source_file or "<in memory>")
         return new
 
+    def with_values(self, values: dict) -> "KneeParameters":
+        """A copy with every ``path -> value`` of ``values`` replaced, validated once at the end."""
+        new = self
+        for path, value in values.items():
+            new = _replace_path(new, path.split("."), value, path)
+        _validate(new, new.source_file or "<in memory>")
+        return new
+
     def source_of(self, path: str) -> str:
         return dict(self.sources).get(path, "")
 

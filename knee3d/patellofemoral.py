@@ -48,6 +48,7 @@ import numpy as np
 
 from .errors import ContactError, ParameterError
 from .kinematics import KinematicState, cross
+from .surfaces import eigh_2x2_kernel
 
 FACETS = ("medial", "lateral")
 DEFAULT_FILE = "patellofemoral.toml"
@@ -319,7 +320,11 @@ def _outward_dot(xu, n):
 
 @_jit
 def _pf_newton(par, n, u_start, max_iter, descent):
-    """PatellofemoralContact._newton for one facet: returns (u (2,), ok, iterations)."""
+    """Newton on r(u) = [n . x_theta, n . x_z] = 0 (Kim eq. 1) for one facet from ``u_start``, step
+    limited and backtracked on |r|^2 (scaled by |x_u|). With ``descent`` the Hessian A = [n . x_uu]
+    is shifted to be positive definite and steps are backtracked on phi = n . x instead, so the
+    iteration goes to a local deepest point (convex contact), not a saddle. Returns (u (2,), ok,
+    iterations)."""
     u = u_start.copy()
     x = np.empty(3)
     xu = np.empty((3, 2))
@@ -335,27 +340,17 @@ def _pf_newton(par, n, u_start, max_iter, descent):
         if it == max_iter:
             break
         a00, a01, a11 = _relative_hessian_2x2(n, xuu)
-        if descent:  # shift A to be positive definite: eigenvalues floored at 1e-3 of the largest
-            m = 0.5 * (a00 + a11)
-            d = 0.5 * (a00 - a11)
-            rad = math.sqrt(d * d + a01 * a01)
-            w0, w1 = m - rad, m + rad
+        if descent:  # shift A to be positive definite: A = V max(w, floor) V^T, floor 1e-3 of max |w|
+            w0, w1, v00, v10, v01, v11 = eigh_2x2_kernel(a00, a01, a11)
             floor = 1e-3 * max(max(abs(w0), abs(w1)), 1e-12)
-            if a01 == 0.0:
-                a00, a11 = max(a00, floor), max(a11, floor)
-            else:  # unit eigenvector v of w1 (the form without cancellation), A = V max(w, floor) V^T
-                if d >= 0.0:
-                    v0, v1 = w1 - a11, a01
-                else:
-                    v0, v1 = a01, w1 - a00
-                nv = math.sqrt(v0 * v0 + v1 * v1)
-                v0, v1 = v0 / nv, v1 / nv
-                f0, f1 = max(w0, floor), max(w1, floor)
-                # A = f1 v v^T + f0 (I - v v^T)
-                a00 = f0 + (f1 - f0) * v0 * v0
-                a01 = (f1 - f0) * v0 * v1
-                a11 = f0 + (f1 - f0) * v1 * v1
-        du0, du1, ok = _solve_2x2(a00, a01, a01, a11, r0, r1)
+            f0, f1 = max(w0, floor), max(w1, floor)
+            a00 = (v00 * f0) * v00 + (v01 * f1) * v01
+            a01 = (v00 * f0) * v10 + (v01 * f1) * v11
+            a10 = (v10 * f0) * v00 + (v11 * f1) * v01
+            a11 = (v10 * f0) * v10 + (v11 * f1) * v11
+        else:
+            a10 = a01
+        du0, du1, ok = _solve_2x2(a00, a01, a10, a11, r0, r1)
         if not ok:
             return u, False, it
         du0, du1 = -du0, -du1
@@ -478,12 +473,14 @@ def _groove_curvatures(par, x):
                 hi = H[i, 0] * T[0, b] + H[i, 1] * T[1, b] + H[i, 2] * T[2, b]
                 s += T[i, a] * hi
             S[a, b] = s / gn
-    k, v = np.linalg.eigh(S)
+    w0, w1, v00, v10, v01, v11 = eigh_2x2_kernel(S[0, 0], S[1, 0], S[1, 1])  # (numpy.linalg.eigh: lower triangle)
+    k = np.empty(2)
+    k[0], k[1] = w0, w1
     d1 = np.empty(3)
     d2 = np.empty(3)
     for i in range(3):
-        d1[i] = T[i, 0] * v[0, 0] + T[i, 1] * v[1, 0]
-        d2[i] = T[i, 0] * v[0, 1] + T[i, 1] * v[1, 1]
+        d1[i] = T[i, 0] * v00 + T[i, 1] * v10
+        d2[i] = T[i, 0] * v01 + T[i, 1] * v11
     return k, d1, d2
 
 
@@ -809,62 +806,11 @@ class PatellofemoralContact:
         m = cross(xu[..., 1], xu[..., 0])
         return m / np.linalg.norm(m, axis=-1, keepdims=True)
 
-    def _cold_start(self, i, n):
-        """The fitted-domain sample deepest into the facet's half-space (least n . x)."""
-        u, x, _ = self._samples[i]
-        return u[np.argmin(x @ n)].copy()
-
-    def _relative_hessian(self, i, n, u):
-        """Eigenvalues of [n . x_uu] (positive definite <=> a strict local deepest point)."""
-        _, _, xuu = self.grooves[i].point_derivatives(u[0], u[1])
-        return np.linalg.eigvalsh(np.einsum("i,iab->ab", n, xuu))
-
-    def _newton(self, i, n, u, max_iter, descent=False):
-        """Newton on r(u) = [n . x_theta, n . x_z] = 0 (Kim eq. 1), step limited and backtracked
-        on |r|^2 (scaled by |x_u|). With ``descent`` the Hessian A = [n . x_uu] is shifted to be
-        positive definite and steps are backtracked on phi = n . x instead, so the iteration
-        goes to a local deepest point (convex contact), not a saddle. Returns (u, ok, iterations)."""
-        s = self.grooves[i]
-
-        def evalu(u):
-            x, xu, xuu = s.point_derivatives(u[0], u[1])
-            return x @ n, n @ xu, np.linalg.norm(xu, axis=0), xu, xuu
-
-        phi, r, scale, xu, xuu = evalu(u)
-        for it in range(max_iter + 1):
-            if np.all(np.abs(r) / scale < _TOL_TANGENT) and self._outward(xu) @ n < 0:
-                return u, True, it
-            if it == max_iter:
-                break
-            A = np.einsum("i,iab->ab", n, xuu)
-            if descent:
-                w, V = np.linalg.eigh(A)
-                floor = 1e-3 * max(abs(w).max(), 1e-12)
-                A = (V * np.maximum(w, floor)) @ V.T
-            try:
-                du = -np.linalg.solve(A, r)
-            except np.linalg.LinAlgError:
-                return u, False, it
-            du /= max(abs(du[0]) / _MAX_STEP_THETA, abs(du[1]) / _MAX_STEP_Z, 1.0)
-            m0 = phi if descent else np.sum((r / scale) ** 2)
-            step = 1.0
-            for _ in range(30):
-                u1 = u + step * du
-                phi1, r1, scale1, xu1, xuu1 = evalu(u1)
-                m1 = phi1 if descent else np.sum((r1 / scale1) ** 2)
-                if m1 < m0 or (not descent and m0 < 1e-26) or (descent and abs(m1 - m0) < 1e-17):
-                    break
-                step *= 0.5
-            else:
-                return u, False, it
-            u, phi, r, scale, xu, xuu = u1, phi1, r1, scale1, xu1, xuu1
-        return u, False, max_iter
-
     def find_contact_points(self, normals: np.ndarray, max_iter: int = 40):
         """Groove points (theta, z) whose outward normal is -n, per facet: Newton from the warm
         start; if that fails or lands on a non-convex point, descent from the cold start (the
         deepest fitted sample), then Newton from it; a convex solution is preferred. Raises
-        ContactError if none converges. (Compiled: :func:`_pf_find`, which is :meth:`_newton`.)"""
+        ContactError if none converges. (Compiled: :func:`_pf_find`, :func:`_pf_newton`.)"""
         us, total = [], 0
         normals = np.asarray(normals, float)
         for i in range(2):
@@ -876,8 +822,8 @@ class PatellofemoralContact:
                                        has_warm, u_s, x_s, max_iter)
             total += it
             if not ok:
-                raise ContactError(f"{self.names[i]} patellofemoral contact point not found for facet normal {n}: "
-                                   f"Newton stopped at (theta, z) = {last} after {total} iterations")
+                raise ContactError(f"{self.names[i]} patellofemoral contact point not found for facet normal "
+                                   f"{_vec(n)}: Newton stopped at (theta, z) = {_vec(last)} after {total} iterations")
             us.append(u)
         self._warm = [u.copy() for u in us]
         return np.array(us), total
@@ -903,9 +849,9 @@ class PatellofemoralContact:
             self._support_hi, self._support_off, 40)
         for i in range(2):
             if not found[i]:
-                raise ContactError(f"{self.names[i]} patellofemoral contact point not found for facet normal {n[i]}: "
-                                   f"Newton stopped at (theta, z) = {last[i]} after {iters[:i + 1].sum()} "
-                                   "iterations")
+                raise ContactError(f"{self.names[i]} patellofemoral contact point not found for facet normal "
+                                   f"{_vec(n[i])}: Newton stopped at (theta, z) = {_vec(last[i])} after "
+                                   f"{iters[:i + 1].sum()} iterations")
         self._warm = [u[0].copy(), u[1].copy()]
         if not derivatives:
             dg = d2g = dx = None
@@ -914,6 +860,12 @@ class PatellofemoralContact:
 
 
 _NO_DJ = np.zeros((6, 12, 12))
+
+
+def _vec(x) -> str:
+    """A short vector for messages (numpy's array printing costs ~0.1 ms, and the solvers' line
+    searches raise these errors often)."""
+    return "[" + " ".join(f"{v:.8g}" for v in x) + "]"
 
 
 @_jit

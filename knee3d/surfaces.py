@@ -15,9 +15,15 @@ these methods, never which polynomial a surface is.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
+import numba
 import numpy as np
+
+# compiled kernels (numba; cached on disk)
+_jit = numba.njit(cache=True, error_model="numpy", nogil=True)
+_EPS_HALF = float(np.finfo(float).eps) / 2  # LAPACK dlamch('E')
 
 
 def _adjugate3(H: np.ndarray) -> np.ndarray:
@@ -141,20 +147,107 @@ class Plane:
 def principal_curvatures(g: np.ndarray, H: np.ndarray):
     """Principal curvatures (k1 <= k2) and unit principal directions (3,), (3,) at a point.
 
-    Second fundamental form P H P / |g| restricted to the tangent plane (convex > 0).
+    Second fundamental form P H P / |g| restricted to the tangent plane (convex > 0); compiled
+    (:func:`_principal_curvatures_kernel`).
     """
-    gn = np.linalg.norm(g)
-    n = g / gn
+    k, d1, d2 = _principal_curvatures_kernel(np.asarray(g, float), np.ascontiguousarray(H, dtype=float))
+    return k, d1, d2
+
+
+@_jit
+def _principal_curvatures_kernel(g, H):
+    gn = math.sqrt(g[0] * g[0] + g[1] * g[1] + g[2] * g[2])
+    n = (g[0] / gn, g[1] / gn, g[2] / gn)
     # orthonormal tangent basis
-    helper = np.array([1.0, 0.0, 0.0]) if abs(n[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    t1 = np.cross(n, helper)
-    t1 /= np.linalg.norm(t1)
-    t2 = np.cross(n, t1)
-    T = np.stack([t1, t2], axis=1)
-    S = T.T @ H @ T / gn
-    k, v = np.linalg.eigh(S)
-    dirs = T @ v
-    return k, dirs[:, 0], dirs[:, 1]
+    hx, hy = (1.0, 0.0) if abs(n[0]) < 0.9 else (0.0, 1.0)
+    c = (n[1] * 0.0 - n[2] * hy, n[2] * hx - n[0] * 0.0, n[0] * hy - n[1] * hx)  # n x helper
+    cn = math.sqrt(c[0] * c[0] + c[1] * c[1] + c[2] * c[2])
+    t1 = (c[0] / cn, c[1] / cn, c[2] / cn)
+    t2 = (n[1] * t1[2] - n[2] * t1[1], n[2] * t1[0] - n[0] * t1[2], n[0] * t1[1] - n[1] * t1[0])
+    S = np.empty((2, 2))  # T^T H T / |g|, T = [t1 t2]
+    for a in range(2):
+        ta = t1 if a == 0 else t2
+        for b in range(2):
+            tb = t1 if b == 0 else t2
+            s = 0.0
+            for i in range(3):
+                s += ta[i] * (H[i, 0] * tb[0] + H[i, 1] * tb[1] + H[i, 2] * tb[2])
+            S[a, b] = s / gn
+    w0, w1, v00, v10, v01, v11 = eigh_2x2_kernel(S[0, 0], S[1, 0], S[1, 1])
+    k = np.empty(2)
+    k[0], k[1] = w0, w1
+    d1 = np.empty(3)
+    d2 = np.empty(3)
+    for i in range(3):
+        d1[i] = t1[i] * v00 + t2[i] * v10
+        d2[i] = t1[i] * v01 + t2[i] * v11
+    return k, d1, d2
+
+
+@_jit
+def eigh_2x2_kernel(a, b, c):
+    """Eigen-decomposition of the symmetric [[a, b], [b, c]] exactly as LAPACK dsyevd (numpy.linalg.eigh)
+    does it for n = 2 (dsteqr: negligible off-diagonal test, dlaev2, ascending sort): returns
+    (w0, w1, V00, V10, V01, V11), w0 <= w1, columns of V the unit eigenvectors."""
+    # dsteqr: split if the off-diagonal is negligible
+    if b == 0.0 or abs(b) <= math.sqrt(abs(a)) * math.sqrt(abs(c)) * _EPS_HALF:
+        if a <= c:
+            return a, c, 1.0, 0.0, 0.0, 1.0
+        return c, a, 0.0, 1.0, 1.0, 0.0
+    # dlaev2
+    sm = a + c
+    df = a - c
+    adf = abs(df)
+    tb = b + b
+    ab = abs(tb)
+    if abs(a) > abs(c):
+        acmx, acmn = a, c
+    else:
+        acmx, acmn = c, a
+    if adf > ab:
+        rt = adf * math.sqrt(1.0 + (ab / adf) ** 2)
+    elif adf < ab:
+        rt = ab * math.sqrt(1.0 + (adf / ab) ** 2)
+    else:
+        rt = ab * math.sqrt(2.0)
+    if sm < 0.0:
+        rt1 = 0.5 * (sm - rt)
+        sgn1 = -1
+        rt2 = (acmx / rt1) * acmn - (b / rt1) * b
+    elif sm > 0.0:
+        rt1 = 0.5 * (sm + rt)
+        sgn1 = 1
+        rt2 = (acmx / rt1) * acmn - (b / rt1) * b
+    else:
+        rt1 = 0.5 * rt
+        rt2 = -0.5 * rt
+        sgn1 = 1
+    if df >= 0.0:
+        cs = df + rt
+        sgn2 = 1
+    else:
+        cs = df - rt
+        sgn2 = -1
+    acs = abs(cs)
+    if acs > ab:
+        ct = -tb / cs
+        sn1 = 1.0 / math.sqrt(1.0 + ct * ct)
+        cs1 = ct * sn1
+    else:
+        if ab == 0.0:
+            cs1, sn1 = 1.0, 0.0
+        else:
+            tn = -cs / tb
+            cs1 = 1.0 / math.sqrt(1.0 + tn * tn)
+            sn1 = tn * cs1
+    if sgn1 == sgn2:
+        tn = cs1
+        cs1 = -sn1
+        sn1 = tn
+    # Z = [[c, -s], [s, c]]: (rt1, (c, s)), (rt2, (-s, c)); sorted ascending
+    if rt1 <= rt2:
+        return rt1, rt2, cs1, sn1, -sn1, cs1
+    return rt2, rt1, -sn1, cs1, cs1, sn1
 
 
 def gaussian_curvature(g: np.ndarray, H: np.ndarray):

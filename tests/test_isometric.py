@@ -95,8 +95,13 @@ def test_sweep_converges_over_the_range(iknee, task):
         if not r.patella_unloaded:
             assert r.patella_force_residual_N <= 1e-6 and r.patella_moment_residual_Nm <= 1e-7
         else:
-            # only a passive, slack quadriceps leaves the patella unloaded
-            assert task == "flexion" and np.all(r.state.muscle_forces[:4] < 1e-6)
+            # only a passive, slack quadriceps leaves the patella unloaded, and then every force on
+            # the patella is zero (quadriceps, stabilizers, contacts, patellar ligament): it is in
+            # equilibrium exactly, at one of its admissible rest poses
+            st = r.state
+            assert task == "flexion" and np.all(st.muscle_forces[:4] < 1e-6)
+            assert np.all(st.stabilizers.tensions < 1e-6) and np.all(st.pf_force == 0)
+            assert st.patellar_ligament_N == 0 and np.all(st.patellofemoral.gap >= -1e-9)
 
 
 def test_sweep_command_writes_the_documented_columns(tmp_path):

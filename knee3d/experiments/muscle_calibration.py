@@ -347,7 +347,7 @@ def write_calibrated_muscles(res: MuscleCalibrationResult, template_path, out_pa
         out.append(line)
     header = [
         "# knee3d default muscles: OUTPUT of `knee3d calibrate-muscles` (do not edit by hand).",
-        f"# Max isometric force scales and tendon slack length scales fitted to the human maximum isometric",
+        "# Max isometric force scales and tendon slack length scales fitted to the human maximum isometric",
         f"# torque data in {targets_name} (Anderson et al. 2007 fit, 68 kg, 1.77 m); normalized RMS",
         f"# {res.rms_normalized(res.before):.3f} -> {res.rms_normalized(res.after):.3f}. Start: the Lenhart 2015 values below.",
         "#",
@@ -360,7 +360,7 @@ def muscle_calibration_report(res: MuscleCalibrationResult, out_name: str, targe
     lines = ["# Muscle calibration report", "", f"- muscle file written: `{out_name}`",
              f"- torque data: `{targets_name}` (Anderson et al. 2007 fit, 68 kg, 1.77 m)",
              f"- optimizer: Levenberg-Marquardt with the implicit-function-theorem torque Jacobian, {res.evaluations} trial evaluations (both sweeps), {res.seconds:.0f} s; "
-             f"{res.message}", f"- failed solves during the fit (penalized, counted): {res.failed_solves}",
+             f"{res.message}", f"- angles that failed during the fit (their trials rejected): {res.failed_solves}",
              f"- normalized RMS (model - mean)/SD: before {res.rms_normalized(res.before):.3f}, after "
              f"{res.rms_normalized(res.after):.3f}", "", "| parameter | start | fitted |", "|---|---:|---:|"]
     lines += [f"| {n} | {a:.4f} | {b:.4f} |" for n, a, b in zip(res.names, res.x0, res.x)]

@@ -16,7 +16,6 @@ valid choices.
 
 from __future__ import annotations
 
-import copy
 import dataclasses
 import hashlib
 import math
@@ -26,7 +25,6 @@ from ...errors import ParameterError
 from ...isometric import IsometricKnee
 from ...muscle_parameters import MUSCLE_NAMES, HillConstants, MuscleSet, load_muscle_set
 from ...parameters import COMPARTMENTS, KneeParameters, load_parameters
-from ...parameters import _replace_path, _validate  # one validation for many values (see with_values)
 from ...patellofemoral import PatellofemoralGeometry, load_patellofemoral
 
 MUSCLE_FIELDS = ("max_isometric_force", "optimal_fiber_length", "tendon_slack_length",
@@ -93,15 +91,12 @@ class ModelParameters:
             if path not in knee_vals:
                 new = new.with_value(path, v)
         if knee_vals:
-            knee = self.knee
             for path in knee_vals:
                 self.get_value(path)  # unknown paths -> ParameterError
             try:
-                for path, v in knee_vals.items():
-                    knee = _replace_path(knee, path.split("."), v, path)
+                knee = self.knee.with_values(knee_vals)
             except KeyError as exc:
                 raise ParameterError(exc.args[0]) from None
-            _validate(knee, knee.source_file or "<in memory>")
             new = dataclasses.replace(new, knee=knee)
         return new
 
@@ -171,13 +166,9 @@ def _muscle_with(ms: MuscleSet, path: str, value) -> MuscleSet:
 # distributed runs then agree to the last bit) and a freshly built knee skips its ~40 ms cold start.
 
 def warm_state(knee: IsometricKnee):
-    """A copy of the inner solvers' warm starts (private state of the force elements)."""
-    return (copy.deepcopy(knee.paths._warm), [None if w is None else w.copy() for w in knee.pf._warm],
-            [None if w is None else w.copy() for w in knee.passive.contact._warm])
+    """A copy of the inner solvers' warm starts (:meth:`IsometricKnee.warm_state`)."""
+    return knee.warm_state()
 
 
 def set_warm_state(knee: IsometricKnee, state) -> None:
-    paths, pf, tf = state
-    knee.paths._warm = copy.deepcopy(paths)
-    knee.pf._warm = [None if w is None else w.copy() for w in pf]
-    knee.passive.contact._warm = [None if w is None else w.copy() for w in tf]
+    knee.set_warm_state(state)
