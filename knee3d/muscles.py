@@ -16,10 +16,16 @@ d2L/dq2 are computed analytically; nothing here uses finite differences.
   vertices (Cauchy-Schwarz makes the minimizer an equally spaced inscribed polygon of the
   geodesic; error O(1/N^2)). L is the exact value of a smooth minimization, so by the envelope
   theorem dL/dp = unit tangents, and d2L/dp2 = F_pp - F_py F_yy^-1 F_yp (exact for that L).
-  Solved for all wrapped ellipsoid segments at once by batched Newton from the warm start plus a
-  first-order predictor, with a damped-Newton fallback (docs/muscles.md, section 2).
+  Solved per wrapped segment by Newton from the warm start plus a first-order predictor, with a
+  damped-Newton fallback (docs/muscles.md, section 2). The vertex Hessian is block tridiagonal
+  (2x2 blocks) minus a rank-one term: it is factored in O(N) (band Cholesky + Sherman-Morrison),
+  which is also the positive-definiteness test.
 
-The Hill model is :func:`solve_isometric` (Zajac 1989; Thelen 2003 curves; linear tendon).
+The Hill model is :class:`HillModel` (Zajac 1989; Thelen 2003 curves; linear tendon).
+
+Speed: the per-point and per-segment algebra runs in numba kernels (``@_jit``, cached on disk
+under ``__pycache__``: the first use in a fresh checkout compiles them, later processes load
+them); the Python layer keeps the warm starts, the fallbacks and the error messages.
 """
 
 from __future__ import annotations

@@ -47,18 +47,18 @@ def test_warm_started_torques_equal_cold_sweeps(params, torque_model):
         np.testing.assert_allclose(warm[task], cold[task], rtol=1e-8)
 
 
-@pytest.mark.slow
 def test_calibration_recovers_known_scales(params):
     """Torques made by the model itself with known scales: the fit from the unscaled muscles
-    recovers them (all residuals vanish; the weak slack prior is switched off by a huge SD)."""
+    recovers them (all residuals vanish; the weak slack prior is switched off by a huge SD, so the
+    10 torques must determine the 7 scales)."""
     muscles = load_muscle_set(base_muscle_file())
     pf = load_patellofemoral()
     truth = np.ones(N)
     truth[:3] = [1.15, 0.9, 1.04]  # extensor and flexor force scales, vasti slack length
-    angles = np.array([30.0, 60.0, 90.0])
+    angles = np.array([20.0, 40.0, 50.0, 60.0, 90.0])
     model, failed = model_torques(params, apply_scales(muscles, truth), pf, angles)
     assert failed == 0
-    targets = {t: {"flexion_deg": angles, "mean": model[t], "sd": np.full(3, 5.0)} for t in model}
+    targets = {t: {"flexion_deg": angles, "mean": model[t], "sd": np.full(len(angles), 5.0)} for t in model}
     res = calibrate_muscles(params, muscles, pf, targets, angles, slack_prior_sd=1e6, max_evaluations=30,
                             start_grid=None)
     assert res.success, res.message
