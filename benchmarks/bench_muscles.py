@@ -7,7 +7,8 @@ Prints, at a few knee flexion angles (Lenhart pose, pf flexion 30 deg), the medi
 one ``evaluate`` with and without second derivatives, in two regimes:
 * ``warm``: repeated at the same pose (the ellipsoid solve starts from its previous solution, as
   in the Newton iterations of an equilibrium solve);
-* ``sweep``: consecutive poses 0.5 deg apart (continuation, as in an isometric sweep);
+* ``sweep``: consecutive poses 0.5 deg apart, back and forth over 5 deg (continuation, as in an
+  isometric sweep);
 and ``cold``: a fresh MusclePaths each call (no warm start available); and the isometric Hill solve
 of the 13 muscles at those path lengths (full activation and passive).
 The kinematics (``KneeKinematics.compute``) are evaluated once outside the timed region. BLAS/LAPACK
@@ -57,8 +58,9 @@ def main():
         wraps = [n for n, a in zip(paths.names, paths.evaluate(st).wrap_active) if a]
         t2 = median_time(lambda: paths.evaluate(st, second_order=True), rep)
         t1 = median_time(lambda: paths.evaluate(st, second_order=False), rep)
-        sweep = [kin.compute(lenhart_pose_to_q(math.radians(deg + 0.5 * i), math.radians(30.0)))
-                 for i in range(rep)]
+        # consecutive poses 0.5 deg apart, back and forth over deg .. deg + 5 (a sweep stays near deg)
+        offsets = [min(i % 20, 20 - i % 20) * 0.5 for i in range(rep)]
+        sweep = [kin.compute(lenhart_pose_to_q(math.radians(deg + o), math.radians(30.0))) for o in offsets]
         it = iter(sweep)
         ts = median_time(lambda: paths.evaluate(next(it), second_order=True), rep)
         try:
