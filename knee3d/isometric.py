@@ -30,11 +30,12 @@ from __future__ import annotations
 import copy
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
 
 from .equilibrium import SEATED_GRAVITY, PassiveKnee, SolverOptions, newton_solve
 from .errors import ContactError, Knee3dError
-from .kinematics import FLEXION, NQ, point_jacobians, wrench_generalized_force
+from .kinematics import FLEXION, NQ, point_jacobians_kernel, wrench_generalized_force, wrench_kernel
 from .ligaments import LigamentSet
 from .muscles import HillModel, MusclePaths, MuscleSolveError
 from .patellofemoral import PatellofemoralContact
@@ -148,6 +149,8 @@ class IsometricKnee:
         self.pad_point_body = np.array([0.0, -pad_distance_m, 0.0])
         self.pad_distance_m = pad_distance_m
         self.gravity = SEATED_GRAVITY
+        self._com_body = np.asarray(params.shank.com_m, float)
+        self._f_grav = params.shank.mass_kg * self.gravity
         self._ext = np.array([n in EXTENSORS for n in self.muscle_names])
         self._flex = np.array([n in FLEXORS for n in self.muscle_names])
         self.scale = np.ones(N_UNKNOWNS)
@@ -195,11 +198,9 @@ class IsometricKnee:
         return q
 
     def evaluate(self, z, flexion_rad, activation, derivatives=True, details=False):
-        """Residual (15,), its exact Jacobian (15, 15) and the state at unknowns ``z``."""
+        """Residual (15,), its exact Jacobian (15, 15) and the state at unknowns ``z``; the force
+        elements' contributions are assembled by the compiled :func:`_isometric_assembly`."""
         q = self.q_from_z(z, flexion_rad)
-        lam = z[11:13]
-        T = z[13]
-        P = z[14]
         kin = self.kinematics.compute(q, derivatives)
         tib, pat = kin.tibia, kin.patella
         lig = self.passive.ligaments.evaluate(tib, derivatives)
@@ -214,77 +215,23 @@ class IsometricKnee:
             dgap = -(pf.normals @ Jp[:3] + np.cross(pf.groove_points, pf.normals) @ Jp[3:])
         else:
             dgap = pf.dgap_dq
-        nq = NQ
-        # patellar ligament (inextensible): forces -T u on the tibia, +T u on the patella
-        xt = tib.points_to_world(self.tuberosity[None])[0]
-        xa = pat.points_to_world(self.apex[None])[0]
-        d = xt - xa
-        L = np.sqrt(d @ d)
-        u = d / L
-        Jt = point_jacobians(xt[None], tib.jacobian)[0]
-        Ja = point_jacobians(xa[None], pat.jacobian)[0]
-        dd = Jt - Ja
-        grad_c = u @ dd  # (nq,)
-        du = (np.eye(3) - np.outer(u, u)) @ dd / L
-        # pad: perpendicular to the shank in the sagittal plane
-        y_t = tib.rotation[:, 1]
-        w = np.array([y_t[1], -y_t[0], 0.0])  # y_T x z_F
-        nw = np.sqrt(w @ w)
-        e_pad = w / nw
-        x_pad = tib.points_to_world(self.pad_point_body[None])[0]
-        com = tib.points_to_world(np.asarray(self.params.shank.com_m, float)[None])[0]
-        f_grav = self.params.shank.mass_kg * self.gravity
-
-        # tibia: every point force in one wrench
-        dy = np.cross(tib.jacobian[3:].T, y_t).T  # (3, nq)
-        dw = np.array([dy[1], -dy[0], np.zeros(nq)])
-        de = (np.eye(3) - np.outer(e_pad, e_pad)) @ dw / nw
-        x_T = np.concatenate([lig.tibia_points, con.femur_points, [com, x_pad, xt]])
-        f_T = np.concatenate([lig.forces_on_tibia, con.forces_on_tibia, [f_grav, P * e_pad, -T * u]])
-        x_P = np.concatenate([stab.tibia_points, [xa]])
-        f_P = np.concatenate([stab.forces_on_tibia, [T * u]])
-        J = None
-        if derivatives:
-            df_T = np.concatenate([lig.dforces_dq, con.dforces_dq, np.zeros((1, 3, nq)), (P * de)[None],
-                                   (-T * du)[None]])
-            dx_T = np.concatenate([point_jacobians(lig.tibia_points, tib.jacobian), con.dpoints_dq,
-                                   point_jacobians(np.array([com, x_pad, xt]), tib.jacobian)])
-            df_P = np.concatenate([stab.dforces_dq, (T * du)[None]])
-            tau_T, dtau_T = wrench_generalized_force(tib, x_T, f_T, df_T, dx_dq=dx_T)
-            tau_P, dtau_P = wrench_generalized_force(pat, x_P, f_P, df_P)
-        else:
-            tau_T, _ = wrench_generalized_force(tib, x_T, f_T)
-            tau_P, _ = wrench_generalized_force(pat, x_P, f_P)
-        tau_m = -F @ paths.jacobian
-        tau_pf = lam @ dgap
-        tau = tau_T + tau_P + tau_m + tau_pf
-        # residual
-        a_fb = KAPPA_GAP * pf.gap
-        root = np.sqrt(a_fb**2 + lam**2 + 2 * FB_SMOOTHING_N**2)
-        r = np.concatenate([tau[:6], tau[6:], a_fb + lam - root, [KAPPA_LENGTH * (L - self.pl_length)]])
-        if derivatives:
-            dtau = dtau_T + dtau_P
-            dtau -= np.einsum("m,mi,mj->ij", hill.dforce_dlength, paths.jacobian, paths.jacobian)
-            dtau -= np.einsum("m,mij->ij", F, paths.hessian)
-            dtau += np.einsum("c,cij->ij", lam, pf.d2gap_dq2)
-            J = np.zeros((N_UNKNOWNS, N_UNKNOWNS))
-            J[:12, :11] = dtau[:, Q_FREE]
-            J[:12, 11:13] = pf.dgap_dq.T
-            J[:12, 13] = -self._unit_generalized(tib, pat, xt, xa, u)
-            J[:12, 14] = self._pad_generalized(tib, x_pad, e_pad)
-            dphi_da = 1 - a_fb / root
-            dphi_db = 1 - lam / root
-            J[12:14, :11] = (dphi_da * KAPPA_GAP)[:, None] * pf.dgap_dq[:, Q_FREE]
-            J[12, 11] = dphi_db[0]
-            J[13, 12] = dphi_db[1]
-            J[14, :11] = KAPPA_LENGTH * grad_c[Q_FREE]
+        d = ((lig.dforces_dq, con.dforces_dq, con.dpoints_dq, stab.dforces_dq, hill.dforce_dlength, paths.hessian,
+              pf.d2gap_dq2, tib.jacobian_derivative, pat.jacobian_derivative) if derivatives else _NO_DERIVATIVES)
+        r, J, tau, x_pad, e_pad = _isometric_assembly(
+            np.asarray(z, float), tib.rotation, tib.translation, tib.jacobian, d[7], pat.rotation, pat.translation,
+            pat.jacobian, d[8], lig.tibia_points, lig.forces_on_tibia, d[0], con.femur_points, con.forces_on_tibia,
+            d[1], d[2], stab.tibia_points, stab.forces_on_tibia, d[3], F, d[4], paths.jacobian, d[5], pf.gap, dgap,
+            d[6], self.tuberosity, self.apex, self.pad_point_body, self._com_body, self._f_grav, self.pl_length,
+            Q_FREE, derivatives)
         state = None
         if details:
-            tau_pad = self._pad_generalized(tib, x_pad, e_pad) * P
-            tau_grav, _ = wrench_generalized_force(tib, com[None], f_grav[None])
+            tau_pad = self._pad_generalized(tib, x_pad, e_pad) * z[14]
+            com = tib.points_to_world(self._com_body[None])[0]
+            tau_grav, _ = wrench_generalized_force(tib, com[None], self._f_grav[None])
             state = IsometricState(q, activation, kin, lig, con, pf, stab, paths.length, -paths.jacobian, F, hill,
-                                   lam.copy(), float(T), float(P), x_pad, e_pad, tau, tau_pad, tau_grav)
-        return r, J, state
+                                   np.array(z[11:13], float), float(z[13]), float(z[14]), x_pad, e_pad, tau, tau_pad,
+                                   tau_grav)
+        return r, (J if derivatives else None), state
 
     def evaluate_tibia_only(self, z, flexion_rad, activation):
         """The 6 tibial equations with an unloaded patella (T = lambda = 0) and their Jacobian
@@ -304,13 +251,6 @@ class IsometricKnee:
         g_pad = self._pad_generalized(tib, x_pad, e_pad)
         g_grav, _ = wrench_generalized_force(tib, com[None], (self.params.shank.mass_kg * self.gravity)[None])
         return float(task.sign * (z[14] * g_pad[FLEXION] + g_grav[FLEXION]))
-
-    @staticmethod
-    def _unit_generalized(tib, pat, xt, xa, u):
-        """Generalized force of a unit tension: -u on the tibia at xt, +u on the patella at xa."""
-        a, _ = wrench_generalized_force(tib, xt[None], -u[None])
-        b, _ = wrench_generalized_force(pat, xa[None], u[None])
-        return -(a + b)
 
     @staticmethod
     def _pad_generalized(tib, x_pad, e_pad):
@@ -333,6 +273,168 @@ class IsometricKnee:
         rot = np.abs(dz[[3, 4, 8, 9, 10]]).max() / opts.max_rotation_step_rad
         worst = max(trans, rot)
         return dz / worst if worst > 1.0 else dz
+
+
+_jit = numba.njit(cache=True, error_model="numpy", nogil=True)
+_NO_DERIVATIVES = (np.zeros((1, 3, NQ)),) * 4 + (np.zeros(1), np.zeros((1, NQ, NQ)), np.zeros((2, NQ, NQ)),
+                                                  np.zeros((6, NQ, NQ)), np.zeros((6, NQ, NQ)))
+
+
+@_jit
+def _isometric_assembly(z, Rt, tt, Jt, dJt, Rp, tp, Jp, dJp, lig_x, lig_f, lig_df, con_x, con_f, con_df, con_dx,
+                        stab_x, stab_f, stab_df, F, dF, dL, d2L, gap, dgap, d2gap, tuberosity, apex, pad_body,
+                        com_body, f_grav, pl_length, q_free, derivatives):
+    """Residual (15,) and Jacobian (15, 15) of IsometricKnee.evaluate from its force elements
+    (the equations of the module docstring in one compiled pass); also the pad point and direction."""
+    nq = Jt.shape[1]
+    lam0, lam1, T, P = z[11], z[12], z[13], z[14]
+    xt = np.empty((1, 3))
+    xa = np.empty((1, 3))
+    x_pad = np.empty(3)
+    com = np.empty(3)
+    for a in range(3):
+        xt[0, a] = (tuberosity[0] * Rt[a, 0] + tuberosity[1] * Rt[a, 1] + tuberosity[2] * Rt[a, 2]) + tt[a]
+        xa[0, a] = (apex[0] * Rp[a, 0] + apex[1] * Rp[a, 1] + apex[2] * Rp[a, 2]) + tp[a]
+        x_pad[a] = (pad_body[0] * Rt[a, 0] + pad_body[1] * Rt[a, 1] + pad_body[2] * Rt[a, 2]) + tt[a]
+        com[a] = (com_body[0] * Rt[a, 0] + com_body[1] * Rt[a, 1] + com_body[2] * Rt[a, 2]) + tt[a]
+    # patellar ligament (inextensible): forces -T u on the tibia, +T u on the patella
+    d = (xt[0, 0] - xa[0, 0], xt[0, 1] - xa[0, 1], xt[0, 2] - xa[0, 2])
+    L = np.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
+    u = np.array([d[0] / L, d[1] / L, d[2] / L])
+    dd = point_jacobians_kernel(xt, Jt)[0] - point_jacobians_kernel(xa, Jp)[0]  # (3, nq)
+    grad_c = np.empty(nq)
+    du = np.empty((3, nq))
+    for k in range(nq):
+        grad_c[k] = u[0] * dd[0, k] + u[1] * dd[1, k] + u[2] * dd[2, k]
+        for a in range(3):
+            s = 0.0
+            for b in range(3):
+                s += ((1.0 if a == b else 0.0) - u[a] * u[b]) * dd[b, k]
+            du[a, k] = s / L
+    # pad: perpendicular to the shank in the sagittal plane (y_T x z_F)
+    y0, y1, y2 = Rt[0, 1], Rt[1, 1], Rt[2, 1]
+    w = (y1, -y0, 0.0)
+    nw = np.sqrt(w[0] * w[0] + w[1] * w[1])
+    e_pad = np.array([w[0] / nw, w[1] / nw, 0.0])
+    de = np.empty((3, nq))
+    for k in range(nq):
+        w0, w1, w2 = Jt[3, k], Jt[4, k], Jt[5, k]
+        dy0, dy1 = w1 * y2 - w2 * y1, w2 * y0 - w0 * y2
+        dw = (dy1, -dy0, 0.0)
+        for a in range(3):
+            s = 0.0
+            for b in range(3):
+                s += ((1.0 if a == b else 0.0) - e_pad[a] * e_pad[b]) * dw[b]
+            de[a, k] = s / nw
+    # tibia: every point force in one wrench
+    nl, nc = lig_x.shape[0], con_x.shape[0]
+    mT = nl + nc + 3
+    x_T = np.empty((mT, 3))
+    f_T = np.empty((mT, 3))
+    for i in range(nl):
+        for a in range(3):
+            x_T[i, a], f_T[i, a] = lig_x[i, a], lig_f[i, a]
+    for i in range(nc):
+        for a in range(3):
+            x_T[nl + i, a], f_T[nl + i, a] = con_x[i, a], con_f[i, a]
+    for a in range(3):
+        x_T[mT - 3, a], x_T[mT - 2, a], x_T[mT - 1, a] = com[a], x_pad[a], xt[0, a]
+        f_T[mT - 3, a], f_T[mT - 2, a], f_T[mT - 1, a] = f_grav[a], P * e_pad[a], -T * u[a]
+    ns = stab_x.shape[0]
+    x_P = np.empty((ns + 1, 3))
+    f_P = np.empty((ns + 1, 3))
+    for i in range(ns):
+        for a in range(3):
+            x_P[i, a], f_P[i, a] = stab_x[i, a], stab_f[i, a]
+    for a in range(3):
+        x_P[ns, a] = xa[0, a]
+        f_P[ns, a] = T * u[a]
+    zero3 = np.zeros(3)
+    zero3n = np.zeros((3, nq))
+    if derivatives:
+        df_T = np.zeros((mT, 3, nq))
+        for a in range(3):
+            for k in range(nq):
+                for i in range(nl):
+                    df_T[i, a, k] = lig_df[i, a, k]
+                for i in range(nc):
+                    df_T[nl + i, a, k] = con_df[i, a, k]
+            for k in range(nq):
+                df_T[mT - 2, a, k] = P * de[a, k]
+                df_T[mT - 1, a, k] = -T * du[a, k]
+        dx_T = point_jacobians_kernel(x_T, Jt)
+        df_P = np.empty((ns + 1, 3, nq))
+        for a in range(3):
+            for k in range(nq):
+                for i in range(nc):
+                    dx_T[nl + i, a, k] = con_dx[i, a, k]
+                for i in range(ns):
+                    df_P[i, a, k] = stab_df[i, a, k]
+            for k in range(nq):
+                df_P[ns, a, k] = T * du[a, k]
+        dx_P = point_jacobians_kernel(x_P, Jp)
+    else:
+        df_T = dx_T = df_P = dx_P = np.zeros((1, 3, nq))
+    tau_T, dtau_T = wrench_kernel(Jt, dJt, x_T, f_T, df_T, dx_T, zero3, zero3n, derivatives)
+    tau_P, dtau_P = wrench_kernel(Jp, dJp, x_P, f_P, df_P, dx_P, zero3, zero3n, derivatives)
+    nm = F.shape[0]
+    tau = np.empty(nq)
+    for k in range(nq):
+        tm = 0.0
+        for m in range(nm):
+            tm += -F[m] * dL[m, k]
+        tau[k] = ((tau_T[k] + tau_P[k]) + tm) + (lam0 * dgap[0, k] + lam1 * dgap[1, k])
+    r = np.empty(N_UNKNOWNS)
+    for k in range(nq):
+        r[k] = tau[k]
+    lam = (lam0, lam1)
+    a_fb = (KAPPA_GAP * gap[0], KAPPA_GAP * gap[1])
+    root = (np.sqrt(a_fb[0] ** 2 + lam0 ** 2 + 2 * FB_SMOOTHING_N ** 2),
+            np.sqrt(a_fb[1] ** 2 + lam1 ** 2 + 2 * FB_SMOOTHING_N ** 2))
+    r[12] = a_fb[0] + lam0 - root[0]
+    r[13] = a_fb[1] + lam1 - root[1]
+    r[14] = KAPPA_LENGTH * (L - pl_length)
+    Jac = np.zeros((N_UNKNOWNS, N_UNKNOWNS))
+    if derivatives:
+        for i in range(nq):
+            for jj in range(11):
+                j = q_free[jj]
+                s = dtau_T[i, j] + dtau_P[i, j]
+                t1 = 0.0
+                for m in range(nm):
+                    t1 += dF[m] * dL[m, i] * dL[m, j]
+                t2 = 0.0
+                for m in range(nm):
+                    t2 += F[m] * d2L[m, i, j]
+                s = ((s - t1) - t2) + (lam0 * d2gap[0, i, j] + lam1 * d2gap[1, i, j])
+                Jac[i, jj] = s
+            Jac[i, 11] = dgap[0, i]
+            Jac[i, 12] = dgap[1, i]
+        # generalized force of a unit tension (-u on the tibia at xt, +u on the patella at xa) and of the pad
+        mu_ = np.empty((1, 3))
+        for a in range(3):
+            mu_[0, a] = -u[a]
+        ta, _ = wrench_kernel(Jt, dJt, xt, mu_, df_T, dx_T, zero3, zero3n, False)
+        for a in range(3):
+            mu_[0, a] = u[a]
+        tb, _ = wrench_kernel(Jp, dJp, xa, mu_, df_T, dx_T, zero3, zero3n, False)
+        xp = np.empty((1, 3))
+        ep = np.empty((1, 3))
+        for a in range(3):
+            xp[0, a] = x_pad[a]
+            ep[0, a] = e_pad[a]
+        tpad, _ = wrench_kernel(Jt, dJt, xp, ep, df_T, dx_T, zero3, zero3n, False)
+        for i in range(nq):
+            Jac[i, 13] = ta[i] + tb[i]
+            Jac[i, 14] = tpad[i]
+        for c in range(2):
+            dphi_da = 1 - a_fb[c] / root[c]
+            for jj in range(11):
+                Jac[12 + c, jj] = (dphi_da * KAPPA_GAP) * dgap[c, q_free[jj]]
+            Jac[12 + c, 11 + c] = 1 - lam[c] / root[c]
+        for jj in range(11):
+            Jac[14, jj] = KAPPA_LENGTH * grad_c[q_free[jj]]
+    return r, Jac, tau, x_pad, e_pad
 
 
 SLACK_FORCE_N = 1e-6  # = the force tolerance: a quadriceps head below it is slack
