@@ -62,6 +62,18 @@ def test_bad_paths_list_valid_names(params):
 def test_perturbation_is_validated(params):
     with pytest.raises(ParameterError, match="ligaments.aAC.stiffness"):
         params.with_value("ligaments.aAC.stiffness", -10.0)
+    with pytest.raises(ParameterError, match="ligaments.pPC.stiffness"):
+        params.with_values({"ligaments.aAC.stiffness": 6000.0, "ligaments.pPC.stiffness": -1.0})
+
+
+def test_with_values_equals_successive_with_value(params):
+    values = {"ligaments.aAC.stiffness": 6000.0, "ligaments.aAC.reference_strain": 0.01,
+              "contact.lateral.youngs_modulus": 6e6, "plateaus.medial.posterior_slope_deg": 6.0}
+    one = params.with_values(values)
+    many = params
+    for path, v in values.items():
+        many = many.with_value(path, v)
+    assert one == many and one != params
 
 
 def test_round_trip(tmp_path, params):
