@@ -29,6 +29,7 @@ K_G from its closed-form gradient.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -80,6 +81,18 @@ class ContactState:
     dpoints_dq: np.ndarray | None  # (2, 3, nq) motion of the femoral contact point
 
 
+@functools.lru_cache(maxsize=64)
+def _condyle_samples(center, semi_axes):
+    """Surface points of a condyle ellipsoid (40 x 80 grid) with their outward unit normals (read-only)."""
+    surface = Quadric.ellipsoid(center, semi_axes)
+    v, _ = surface.tessellate(40, 80)
+    g = surface.gradient(v)
+    g = g / np.linalg.norm(g, axis=1, keepdims=True)
+    v.setflags(write=False)
+    g.setflags(write=False)
+    return v, g
+
+
 class TibiofemoralContact:
     """Medial and lateral elastic-layer contacts, built once from the knee parameters."""
 
@@ -95,12 +108,10 @@ class TibiofemoralContact:
         self.aggregate_modulus = np.array([params.contact[c].aggregate_modulus for c in COMPARTMENTS])
         self.layer_thickness = np.array([params.contact[c].layer_thickness for c in COMPARTMENTS])
         self.coefficient = np.pi * self.aggregate_modulus / self.layer_thickness
-        # cold-start samples: surface points with their outward normals
-        self._samples = []
-        for s in self.femoral_surfaces:
-            v, _ = s.tessellate(40, 80)
-            g = s.gradient(v)
-            self._samples.append((v, g / np.linalg.norm(g, axis=1, keepdims=True)))
+        # cold-start samples: surface points with their outward normals (shared by knees with the same
+        # condyles: perturbing a ligament or a modulus does not re-tessellate)
+        self._samples = [_condyle_samples(tuple(params.condyles[c].center_m), tuple(params.condyles[c].semi_axes_m))
+                         for c in COMPARTMENTS]
         self._warm = [None, None]
         self._stack = QuadricStack(self.femoral_surfaces)  # both compartments at once
         self._sample_points = np.array([v for v, _ in self._samples])
