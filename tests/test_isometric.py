@@ -120,3 +120,28 @@ def test_sweep_command_writes_the_documented_columns(tmp_path):
     for k in need:
         assert k in rows[0], k
     assert [r["converged"] for r in rows] == ["true", "true"]
+
+
+def test_antagonist_homotopy_reaches_the_passive_equilibrium(params):
+    """With lengthened vasti tendons the passive quadriceps of the flexion task are slack at 45 deg and
+    the patella's stabilizers are taut at every seated start, so the plain continuation fails; the
+    homotopy in the antagonists' activation (eps -> 0) ends at an equilibrium of the task itself:
+    antagonists at zero activation, residuals at the solver's tolerances, every patellar force zero."""
+    from knee3d.experiments.isometric import _activation_continuation, antagonist_homotopy
+    from knee3d.experiments.muscle_calibration import apply_scales
+    from knee3d.muscle_parameters import base_muscle_file, load_muscle_set
+    from knee3d.patellofemoral import load_patellofemoral
+    base = load_muscle_set(base_muscle_file())
+    x = np.array([2.07, 0.80, 1.3756, 1.0467, 1.0819, 1.0117, 1.0163])
+    knee = IsometricKnee(params, apply_scales(base, x), load_patellofemoral())
+    task, phi = IsometricTask("flexion"), np.radians(45.0)
+    from knee3d.equilibrium import SolverOptions
+    assert not _activation_continuation(knee, task, phi, SolverOptions()).converged
+    res = antagonist_homotopy(knee, task, phi)
+    assert res is not None and res.converged and res.task == task
+    st = res.state
+    antagonists = np.array([n in ("RF", "VMED", "VINT", "VLAT") for n in knee.muscle_names])
+    assert np.all(st.activation[antagonists] == 0.0) and np.all(st.activation[~antagonists] == 1.0)
+    assert res.tibia_force_residual_N <= 1e-6 and res.tibia_moment_residual_Nm <= 1e-7
+    assert res.patella_unloaded and np.all(st.muscle_forces[antagonists] < 1e-6)
+    assert np.all(st.stabilizers.tensions < 1e-6) and st.patellar_ligament_N == 0

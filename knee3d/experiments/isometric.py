@@ -81,8 +81,48 @@ def _failed(task, flexion_rad, z, message) -> IsometricResult:
 
 
 def solve_first_angle(knee: IsometricKnee, task: IsometricTask, flexion_rad: float,
-                      options: SolverOptions = SolverOptions()) -> IsometricResult:
-    """The first angle of a sweep: activation continuation from a passive start."""
+                      options: SolverOptions = SolverOptions(), homotopy: bool = True) -> IsometricResult:
+    """The first angle of a sweep: activation continuation from a passive start; where that fails,
+    the antagonist homotopy (:func:`antagonist_homotopy`)."""
+    res = _activation_continuation(knee, task, flexion_rad, options)
+    if not res.converged and homotopy:
+        alt = antagonist_homotopy(knee, task, flexion_rad, options)
+        if alt is not None:
+            return alt
+    return res
+
+
+# antagonist activations followed down to the task's own (0): the first loads a slack quadriceps
+# (flexion task) enough for a well-conditioned patellar equilibrium
+ANTAGONIST_HOMOTOPY = (0.05, 0.02, 0.01, 0.005, 0.002, 0.001, 5e-4, 2e-4, 1e-4, 5e-5, 2e-5, 1e-5)
+
+
+def antagonist_homotopy(knee: IsometricKnee, task: IsometricTask, flexion_rad: float,
+                        options: SolverOptions = SolverOptions()):
+    """Solve with the antagonists at a small activation eps, then follow eps down to the task's
+    co-contraction (each solve warm-started from the last) and solve there. Only the final
+    equilibrium, at the task's own activation, is returned (None if any step fails): the
+    intermediate states only start the next solve. Helps where passive antagonists are near slack
+    and the patella, held by a few newtons, is nearly singular."""
+    if task.cocontraction >= ANTAGONIST_HOMOTOPY[-1]:
+        return None
+    first = _activation_continuation(knee, IsometricTask(task.name, ANTAGONIST_HOMOTOPY[0]), flexion_rad, options)
+    if not first.converged:
+        return None
+    act = first.state.activation
+    antagonists = act < 1.0
+    z = first.z
+    for eps in ANTAGONIST_HOMOTOPY[1:] + (task.cocontraction,):
+        t = task if eps == task.cocontraction else IsometricTask(task.name, eps)
+        res = solve_isometric(knee, t, flexion_rad, z, activation=np.where(antagonists, eps, act), options=options)
+        if not res.converged:
+            return None
+        z = res.z
+    res.message = f"{res.message} (reached by antagonist homotopy from activation {ANTAGONIST_HOMOTOPY[0]})"
+    return res
+
+
+def _activation_continuation(knee, task, flexion_rad, options):
     try:
         z = _start(knee, task, flexion_rad)
         act = _activation(knee, task, z, flexion_rad)
@@ -162,6 +202,9 @@ def _continue(knee, task, history, rad, options, max_halvings=3):
         res = solve_isometric(knee, task, a, z0, activation=act, options=options)
         if not res.converged:
             res = solve_isometric(knee, task, a, local[-1][1], activation=act, options=options)
+        if not res.converged and halvings == max_halvings:
+            alt = antagonist_homotopy(knee, task, a, options)
+            res = alt if alt is not None else res
         if res.converged:
             local.append((a, res.z.copy()))
             if abs(a - target) < 1e-12:
