@@ -4,8 +4,10 @@ Continuation: at the first angle the agonists' activation is raised in steps (fr
 from a start with the tibia at its passive equilibrium and the patella at Lenhart's default pose
 (rotated with the knee); along the sweep each angle starts from a secant prediction through the
 two previous solutions, with the angle step halved (down to 1/16 of it) when a solve fails.
-A failed angle is reported as such (its row says ``converged=false``) and the sweep goes on from
-the last converged solution.
+Where both fail, the antagonist homotopy is tried: the equilibrium with the antagonists at a small
+activation (0.05, which loads a slack quadriceps in the flexion task), followed down to the task's own
+activation; only that final equilibrium counts. A failed angle is reported as such (its row says
+``converged=false``) and the sweep goes on from the last converged solution.
 """
 
 from __future__ import annotations
