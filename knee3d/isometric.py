@@ -483,11 +483,14 @@ def _unloaded_at(knee, q, activation, tol_N):
     return bool(np.all(F[knee._ext] < tol_N) and not_stretched and stabilizers_slack)
 
 
+UNLOADED_UNKNOWNS = np.array([0, 1, 2, 3, 4, 14])  # tibia (5) + pad: the unknowns of _solve_unloaded
+
+
 def _solve_unloaded(knee, task, flexion_rad, z, activation, options):
     """Tibia + pad when the quadriceps are slack: the patella then carries no load (patellar
     ligament, contacts and stabilizers at zero force) and acts on nothing, and statics leave its
     pose undetermined. Solves the 6 tibial equations for the 5 tibial coordinates and the pad."""
-    idx = np.array([0, 1, 2, 3, 4, 14])
+    idx = UNLOADED_UNKNOWNS
     z = z.copy()
     z[11:14] = 0.0
 
@@ -507,29 +510,27 @@ def _solve_unloaded(knee, task, flexion_rad, z, activation, options):
     return z, out
 
 
-UNLOADED_UNKNOWNS = np.array([0, 1, 2, 3, 4, 14])  # tibia (5) + pad: the unknowns of _solve_unloaded
+def implicit_derivative(jacobian: np.ndarray, dresidual_dp: np.ndarray, patella_unloaded: bool) -> np.ndarray:
+    """dz/dp = -(dR/dz)^-1 dR/dp (implicit function theorem) from the full Jacobian (15, 15) and
+    dR/dp (15, n). With an unloaded patella only the tibial sub-system holds (6 equations in
+    UNLOADED_UNKNOWNS); the patella's unknowns then do not move (their rows are zero)."""
+    dR = np.asarray(dresidual_dp, float)
+    dz = np.zeros((N_UNKNOWNS,) + dR.shape[1:])
+    if patella_unloaded:
+        dz[UNLOADED_UNKNOWNS] = -np.linalg.solve(jacobian[:6][:, UNLOADED_UNKNOWNS], dR[:6])
+    else:
+        dz[:] = -np.linalg.solve(jacobian, dR)
+    return dz
 
 
 def equilibrium_sensitivity(knee: IsometricKnee, result: "IsometricResult", dresidual_dp: np.ndarray) -> np.ndarray:
-    """dz/dp at a converged equilibrium by the implicit function theorem: R(z(p), p) = 0 gives
-    dz/dp = -(dR/dz)^-1 dR/dp, with the solver's exact Jacobian dR/dz at the solution.
-
-    ``dresidual_dp`` (15, n): partial derivatives of the residual at fixed z. With an unloaded
-    patella only the tibial sub-system (6 equations in the tibial coordinates and the pad) holds;
-    the patella's unknowns then do not move (their rows are zero).
-    """
+    """dz/dp at a converged equilibrium (:func:`implicit_derivative` with the solver's exact Jacobian
+    at the solution); ``dresidual_dp`` (15, n): partial derivatives of the residual at fixed z."""
     if not result.converged:
         raise Knee3dError(f"sensitivity needs a converged equilibrium (status {result.status!r} at "
                           f"{np.degrees(result.flexion_rad):.1f} deg)")
     _, J, _ = knee.evaluate(result.z, result.flexion_rad, result.state.activation)
-    dR = np.asarray(dresidual_dp, float)
-    dz = np.zeros((N_UNKNOWNS, dR.shape[1]))
-    if result.patella_unloaded:
-        idx = UNLOADED_UNKNOWNS
-        dz[idx] = -np.linalg.solve(J[:6][:, idx], dR[:6])
-    else:
-        dz[:] = -np.linalg.solve(J, dR)
-    return dz
+    return implicit_derivative(J, dresidual_dp, result.patella_unloaded)
 
 
 def torque_gradient(knee: IsometricKnee, result: "IsometricResult", step_m: float = 1e-7) -> np.ndarray:
@@ -582,7 +583,9 @@ def solve_isometric(knee: IsometricKnee, task: IsometricTask, flexion_rad: float
                        o.condition)
 
     out = None
-    if passive_quads and quadriceps_slack(knee, z0, flexion_rad, activation)[0]:
+    # the unloaded mode first only from an unloaded start (T = lambda = 0, as an unloaded solution
+    # leaves them); from a loaded start Newton first, the unloaded mode where it fails
+    if passive_quads and not np.any(z0[11:14]) and quadriceps_slack(knee, z0, flexion_rad, activation)[0]:
         out = try_unloaded(z0)
     if out is None:
         out = newton_solve(lambda z: knee.evaluate(z, flexion_rad, activation), z0, knee.scale,

@@ -25,6 +25,13 @@ def knee(params):
     return PassiveKnee(params)
 
 
+@pytest.fixture(scope="session")
+def model():
+    """The packaged knee, muscles and patellofemoral geometry as one sensitivity model."""
+    from knee3d.experiments.sensitivity.model import ModelParameters
+    return ModelParameters.load()
+
+
 @pytest.fixture
 def rng():
     return np.random.default_rng(12345)

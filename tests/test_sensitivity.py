@@ -12,7 +12,6 @@ from knee3d.errors import ContactError, Knee3dError, ParameterError
 from knee3d.experiments.columns import isometric_columns
 from knee3d.experiments.isometric import isometric_sweep
 from knee3d.experiments.sensitivity import global_, solve
-from knee3d.experiments.sensitivity.model import ModelParameters
 from knee3d.experiments.sensitivity.outputs import parse_outputs
 from knee3d.experiments.sensitivity.runner import StudySpec, run_study
 from knee3d.experiments.sensitivity.space import load_space, space_from_dict
@@ -21,11 +20,6 @@ from knee3d.isometric import IsometricTask
 from knee3d.parameters import LIGAMENT_NAMES
 
 ANGLES = (40.0, 50.0)
-
-
-@pytest.fixture(scope="module")
-def model():
-    return ModelParameters.load()
 
 
 @pytest.fixture(scope="module")

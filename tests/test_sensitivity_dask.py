@@ -13,18 +13,12 @@ pytest.importorskip("distributed")
 from dask.distributed import Client  # noqa: E402
 
 from knee3d.cli import main  # noqa: E402
-from knee3d.experiments.sensitivity.model import ModelParameters  # noqa: E402
 from knee3d.experiments.sensitivity.runner import StudySpec, local_cluster, run_study  # noqa: E402
 from knee3d.experiments.sensitivity.solve import nominal_solution  # noqa: E402
 from knee3d.experiments.sensitivity.space import space_from_dict  # noqa: E402
 
 ANGLES = (40.0, 50.0)
 SPEC = StudySpec("morris", "extension", ANGLES, samples=4, seed=7)  # 12 samples
-
-
-@pytest.fixture(scope="module")
-def model():
-    return ModelParameters.load()
 
 
 @pytest.fixture(scope="module")

@@ -8,7 +8,6 @@ import pytest
 
 from knee3d.cli import main
 from knee3d.experiments.sensitivity.local import fd_sensitivities, local_sensitivities, local_table
-from knee3d.experiments.sensitivity.model import ModelParameters
 from knee3d.experiments.sensitivity.outputs import parse_outputs
 from knee3d.experiments.sensitivity.solve import nominal_solution, patella_pose_dependent
 from knee3d.experiments.sensitivity.space import space_from_dict
@@ -16,11 +15,6 @@ from knee3d.experiments.sensitivity.space import space_from_dict
 CHECKED = ("torque_Nm", "pad_force_N", "lig_pAC_N", "lig_aMC_N", "tf_medial_N", "tf_lateral_N", "tf_total_N",
            "pf_total_N", "patellar_ligament_N", "tibia_ap_mm", "tibia_internal_rotation_deg", "mus_VLAT_N",
            "patella_tilt_deg", "lig_aPC_N", "lig_pPC_N")
-
-
-@pytest.fixture(scope="module")
-def model():
-    return ModelParameters.load()
 
 
 @pytest.fixture(scope="module")

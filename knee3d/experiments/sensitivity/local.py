@@ -13,7 +13,7 @@ and an output y(z, p) (any sweep column) as dy/dx = dy/dz dz*/dx + dy/dx|_z. Not
 
 with h = ``rel_step`` (hi - lo) of the parameter's range. Where the nominal patella is unloaded
 (flexion near extension, quadriceps slack) the equilibrium is the tibial sub-system (5 tibial
-coordinates + pad force, ``UNLOADED_IDX``) and its 6 x 6 Jacobian is used; columns that follow the
+coordinates + pad force, ``UNLOADED_UNKNOWNS``) and its 6 x 6 Jacobian is used; columns that follow the
 patella's kinematic seat there (patella pose, patellofemoral points, quadriceps lengths) are not
 differentiated (NaN) and the angle's status says so.
 
@@ -30,14 +30,15 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ...isometric import IsometricTask, solve_isometric
+from ...equilibrium import SolverOptions
+from ...isometric import IsometricTask, implicit_derivative, solve_isometric
 from ..columns import isometric_columns
 from .model import ModelParameters, set_warm_state
-from .solve import UNLOADED_IDX, NominalSolution, patella_pose_dependent, row_at
+from .solve import UNLOADED_UNKNOWNS, NominalSolution, patella_pose_dependent, row_at
 from .space import ParameterSpace
 
 DEFAULT_REL_STEP = 1e-4
-MAX_CONDITION = 1e8
+MAX_CONDITION = SolverOptions().max_condition  # the solver's own limit for a healthy equilibrium
 
 
 @dataclass
@@ -65,21 +66,22 @@ def _knees(model, space, j, h):
     return [model.with_values(p.model_values(x0 + s * h)).build() for s in (1.0, -1.0)]
 
 
-def _mask(columns):
-    return np.array([patella_pose_dependent(c) for c in columns])
+def _setup(space, nominal, rel_step):
+    """(task, columns, nominal values (n_a, n_c), NaN derivative array (D, n_a, n_c), steps (D,),
+    mask of the columns that follow the patella's pose) shared by both methods."""
+    columns = nominal.output_columns
+    values = np.array([_vector(r, columns) for r in nominal.rows])
+    deriv = np.full((space.dimension, len(nominal.angles_deg), len(columns)), np.nan)
+    steps = np.array([rel_step * (p.upper - p.lower) for p in space.parameters])
+    pose_cols = np.array([patella_pose_dependent(c) for c in columns])
+    return IsometricTask(nominal.task), columns, values, deriv, steps, pose_cols
 
 
 def local_sensitivities(model: ModelParameters, space: ParameterSpace, nominal: NominalSolution,
                         rel_step: float = DEFAULT_REL_STEP, progress=None) -> LocalSensitivities:
     """d(every output column)/d(every parameter) at every angle of ``nominal``, by the IFT."""
     t_start = time.perf_counter()
-    task = IsometricTask(nominal.task)
-    columns = nominal.output_columns
-    n_a, n_c, D = len(nominal.angles_deg), len(columns), space.dimension
-    values = np.array([_vector(r, columns) for r in nominal.rows])
-    deriv = np.full((D, n_a, n_c), np.nan)
-    steps = np.array([rel_step * (p.upper - p.lower) for p in space.parameters])
-    pose_cols = _mask(columns)
+    task, columns, values, deriv, steps, pose_cols = _setup(space, nominal, rel_step)
     knee0 = model.build()
     jac, status = [], []
     n_eval = 0
@@ -89,9 +91,9 @@ def local_sensitivities(model: ModelParameters, space: ParameterSpace, nominal: 
         _, J, _ = knee0.evaluate(nominal.z[i], phi, nominal.activation[i])
         n_eval += 1
         if nominal.unloaded[i]:
-            J = J[:6][:, UNLOADED_IDX]
-        S = knee0.scale[:J.shape[0]]
-        cond = np.linalg.cond(S[:, None] * J)
+            cond = np.linalg.cond(knee0.scale[:6, None] * J[:6][:, UNLOADED_UNKNOWNS])
+        else:
+            cond = np.linalg.cond(knee0.scale[:, None] * J)
         if not np.isfinite(cond) or cond > MAX_CONDITION:
             jac.append(None)
             status.append(f"not differentiated: Jacobian condition {cond:.2e}")
@@ -99,7 +101,7 @@ def local_sensitivities(model: ModelParameters, space: ParameterSpace, nominal: 
         jac.append(J)
         status.append("ok (patella unloaded: tibial sub-system; patella-pose columns not differentiated)"
                       if nominal.unloaded[i] else "ok")
-    for j in range(D):
+    for j in range(space.dimension):
         h = steps[j]
         kp, km = _knees(model, space, j, h)
         for i, a in enumerate(nominal.angles_deg):
@@ -117,9 +119,7 @@ def local_sensitivities(model: ModelParameters, space: ParameterSpace, nominal: 
             eqs = slice(0, 6) if nominal.unloaded[i] else slice(0, 15)
             if not np.array_equal(R[0][eqs], R[1][eqs]):
                 # the equilibrium moves: outputs along the solution's tangent (z* +- h dz*/dx, x0 +- h)
-                dR = (R[0][eqs] - R[1][eqs]) / (2 * h)
-                v = np.zeros(15)
-                v[UNLOADED_IDX if nominal.unloaded[i] else slice(None)] = -np.linalg.solve(jac[i], dR)
+                v = implicit_derivative(jac[i], (R[0] - R[1]) / (2 * h), bool(nominal.unloaded[i]))
                 ys = []
                 for k, s in ((kp, 1.0), (km, -1.0)):
                     set_warm_state(k, nominal.warm[i])
@@ -144,16 +144,10 @@ def fd_sensitivities(model: ModelParameters, space: ParameterSpace, nominal: Nom
     from ...equilibrium import SolverOptions
     options = options or SolverOptions()
     t_start = time.perf_counter()
-    task = IsometricTask(nominal.task)
-    columns = nominal.output_columns
-    n_a, n_c, D = len(nominal.angles_deg), len(columns), space.dimension
-    values = np.array([_vector(r, columns) for r in nominal.rows])
-    deriv = np.full((D, n_a, n_c), np.nan)
-    steps = np.array([rel_step * (p.upper - p.lower) for p in space.parameters])
-    pose_cols = _mask(columns)
-    status = ["ok"] * n_a
+    task, columns, values, deriv, steps, pose_cols = _setup(space, nominal, rel_step)
+    status = ["ok"] * len(nominal.angles_deg)
     iterations = 0
-    for j in range(D):
+    for j in range(space.dimension):
         h = steps[j]
         kp, km = _knees(model, space, j, h)
         for i, a in enumerate(nominal.angles_deg):

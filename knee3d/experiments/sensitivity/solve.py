@@ -21,14 +21,13 @@ import numpy as np
 
 from ...equilibrium import SolverOptions
 from ...errors import Knee3dError, ParameterError
-from ...isometric import (FLEXION, KAPPA_GAP, KAPPA_LENGTH, IsometricKnee, IsometricResult, IsometricTask,
-                          solve_isometric)
+from ...isometric import (FLEXION, KAPPA_GAP, KAPPA_LENGTH, UNLOADED_UNKNOWNS, IsometricKnee, IsometricResult,
+                          IsometricTask, solve_isometric)
 from ...muscles import MuscleSolveError
 from ..columns import isometric_columns
 from ..isometric import isometric_sweep
 from .model import ModelParameters, set_warm_state, warm_state
 
-UNLOADED_IDX = np.array([0, 1, 2, 3, 4, 14])  # tibial unknowns + pad force (patella unloaded)
 QUADRICEPS = ("RF", "VMED", "VINT", "VLAT")
 SOLVERS = ("newton", "hybr")
 MIN_CONTINUATION_STEP = 1.0 / 64
@@ -171,7 +170,7 @@ def _solve_hybr(knee, values, ctx, i):
     set_warm_state(knee, nom.warm[i])
     unloaded = bool(nom.unloaded[i])
     z0 = nom.z[i].copy()
-    idx = UNLOADED_IDX if unloaded else np.arange(15)
+    idx = UNLOADED_UNKNOWNS if unloaded else np.arange(15)
     scale = knee.scale[:len(idx)] if unloaded else knee.scale
     n_eq = 6 if unloaded else 15
 
