@@ -220,14 +220,7 @@ def load_parameters(path: str | Path | None = None) -> KneeParameters:
     """Load and validate a knee parameter file (the packaged default when ``path`` is None)."""
     path = Path(path) if path is not None else default_parameter_path()
     where = str(path)
-    try:
-        text = path.read_text()
-    except OSError as exc:
-        raise ParameterError(f"{where}: cannot read parameter file ({exc.strerror})") from None
-    try:
-        raw = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ParameterError(f"{where}: not valid TOML: {exc}") from None
+    text, raw = read_toml(path, "parameter file")
     params = _from_dict(raw, where)
     header, sources = _read_comments(text)
     params = dataclasses.replace(params, sources=tuple(sources.items()), header=header,
@@ -236,8 +229,22 @@ def load_parameters(path: str | Path | None = None) -> KneeParameters:
     return params
 
 
-class _Table:
-    """Pops keys from a TOML table and complains about what is missing, wrong or unknown."""
+def read_toml(path: Path, what: str) -> tuple[str, dict]:
+    """(text, parsed tables) of a TOML file; a ParameterError naming the file if it cannot be read
+    or parsed (``what``: e.g. "parameter file", for the message)."""
+    try:
+        text = Path(path).read_text()
+    except OSError as exc:
+        raise ParameterError(f"{path}: cannot read {what} ({exc.strerror})") from None
+    try:
+        return text, tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ParameterError(f"{path}: not valid TOML: {exc}") from None
+
+
+class TomlTable:
+    """Pops keys from a TOML table and complains about what is missing, wrong or unknown (shared by
+    the knee and patellofemoral loaders)."""
 
     def __init__(self, raw, name, where):
         if not isinstance(raw, dict):
@@ -247,7 +254,7 @@ class _Table:
     def _err(self, key, msg):
         return ParameterError(f"{self.where}: {self.name}.{key}: {msg}")
 
-    def number(self, key, default=None):
+    def number(self, key, default=None, positive=False):
         if key not in self.raw:
             if default is not None:
                 return float(default)
@@ -258,6 +265,8 @@ class _Table:
         v = float(v)
         if not math.isfinite(v):
             raise self._err(key, f"must be finite, got {v}")
+        if positive and not v > 0:
+            raise self._err(key, f"must be positive, got {v}")
         return v
 
     def vector(self, key, n=3):
@@ -276,7 +285,7 @@ class _Table:
     def table(self, key):
         if key not in self.raw:
             raise self._err(key, "missing table")
-        return _Table(self.raw.pop(key), f"{self.name}.{key}" if self.name else key, self.where)
+        return TomlTable(self.raw.pop(key), f"{self.name}.{key}" if self.name else key, self.where)
 
     def done(self):
         if self.raw:
@@ -289,7 +298,7 @@ class _Table:
 
 
 def _from_dict(raw: dict, where: str) -> KneeParameters:
-    top = _Table(raw, "", where)
+    top = TomlTable(raw, "", where)
     top.raw.pop("meta", None)
     law_t = top.table("ligament_law")
     law = LigamentLaw(transition_strain=law_t.number("transition_strain"))

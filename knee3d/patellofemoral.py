@@ -37,8 +37,7 @@ function theorem on the contact conditions.
 from __future__ import annotations
 
 import math
-import tomllib
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from functools import cached_property
 from importlib import resources
 from pathlib import Path
@@ -46,8 +45,9 @@ from pathlib import Path
 import numba
 import numpy as np
 
-from .errors import ContactError, ParameterError
+from .errors import ContactError
 from .kinematics import KinematicState, cross
+from .parameters import TomlTable, read_toml
 from .surfaces import eigh_2x2_kernel
 
 FACETS = ("medial", "lateral")
@@ -615,53 +615,6 @@ def default_patellofemoral_path() -> Path:
     return Path(str(resources.files("knee3d") / "data" / DEFAULT_FILE))
 
 
-class _Table:
-    """Reads one TOML table, checking each key once; ``done`` rejects unknown keys."""
-
-    def __init__(self, raw, name, where):
-        if not isinstance(raw, dict):
-            raise ParameterError(f"{where}: [{name}] must be a table")
-        self.raw, self.name, self.where, self.used = raw, name, where, set()
-
-    def _err(self, key, msg):
-        return ParameterError(f"{self.where}: {self.name}.{key}: {msg}")
-
-    def _get(self, key):
-        if key not in self.raw:
-            raise self._err(key, "missing")
-        self.used.add(key)
-        return self.raw[key]
-
-    def number(self, key, positive=False):
-        v = self._get(key)
-        if isinstance(v, bool) or not isinstance(v, (int, float)):
-            raise self._err(key, f"must be a number, got {v!r}")
-        if not math.isfinite(v):
-            raise self._err(key, f"must be finite, got {v}")
-        if positive and not v > 0:
-            raise self._err(key, f"must be positive, got {v}")
-        return float(v)
-
-    def vector(self, key, n):
-        v = self._get(key)
-        if not isinstance(v, list) or len(v) != n:
-            raise self._err(key, f"must be a list of {n} numbers, got {v!r}")
-        out = []
-        for e in v:
-            if isinstance(e, bool) or not isinstance(e, (int, float)) or not math.isfinite(e):
-                raise self._err(key, f"entries must be finite numbers, got {e!r}")
-            out.append(float(e))
-        return tuple(out)
-
-    def table(self, key):
-        return _Table(self._get(key), f"{self.name}.{key}", self.where)
-
-    def done(self):
-        extra = sorted(set(self.raw) - self.used)
-        if extra:
-            raise self._err(extra[0], "unknown key")
-
-
 def load_patellofemoral(path: str | Path | None = None) -> PatellofemoralGeometry:
     """Read and validate a patellofemoral geometry file (default: the packaged one).
 
@@ -669,16 +622,8 @@ def load_patellofemoral(path: str | Path | None = None) -> PatellofemoralGeometr
     non-finite number, a list of the wrong length, a non-unit normal or an empty range."""
     path = Path(path) if path is not None else default_patellofemoral_path()
     where = str(path)
-    try:
-        text = path.read_text()
-    except OSError as exc:
-        raise ParameterError(f"{where}: cannot read patellofemoral file ({exc.strerror})") from None
-    try:
-        raw = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ParameterError(f"{where}: not valid TOML: {exc}") from None
-    top = _Table(raw, "", where)
-    top.name = "patellofemoral"
+    _, raw = read_toml(path, "patellofemoral file")
+    top = TomlTable(raw, "patellofemoral", where)
 
     g = top.table("groove")
     thickness = g.number("femoral_cartilage_thickness_m")
@@ -697,8 +642,8 @@ def load_patellofemoral(path: str | Path | None = None) -> PatellofemoralGeometr
         if len(st) < 2 or not all(a < b for a, b in zip(st[:-1], st[1:])):
             raise t._err("support_theta_rad", "must hold at least 2 increasing angles")
         zlo, zhi = t.vector("support_z_min_m", len(st)), t.vector("support_z_max_m", len(st))
-        surf = PolarQuarticSurface(name, axis, t.number("theta_center_rad"), t.number("theta_scale_rad", True),
-                                   t.number("z_center_m"), t.number("z_scale_m", True),
+        surf = PolarQuarticSurface(name, axis, t.number("theta_center_rad"), t.number("theta_scale_rad", positive=True),
+                                   t.number("z_center_m"), t.number("z_scale_m", positive=True),
                                    t.vector("coefficients_m", len(EXPONENTS)), theta_range, z_range, st, zlo, zhi)
         t.number("rms_m")  # fit report, kept in the file for the reader
         t.number("max_abs_error_m")
@@ -720,7 +665,8 @@ def load_patellofemoral(path: str | Path | None = None) -> PatellofemoralGeometr
 
     t = top.table("patellar_ligament")
     lig = PatellarLigament(t.vector("patella_point_m", 3), t.vector("tibia_point_m", 3),
-                           t.number("slack_length_mean_m", True), t.number("length_zero_pose_m", True))
+                           t.number("slack_length_mean_m", positive=True),
+                           t.number("length_zero_pose_m", positive=True))
     t.done()
 
     s = top.table("stabilizers")
@@ -728,8 +674,8 @@ def load_patellofemoral(path: str | Path | None = None) -> PatellofemoralGeometr
     for name in ("mPFL", "lPFL"):
         t = s.table(name)
         stabs.append(PatellarStabilizer(name, t.vector("femur_point_m", 3), t.vector("patella_point_m", 3),
-                                        t.number("stiffness", True), t.number("reference_strain"),
-                                        t.number("reference_length_m", True)))
+                                        t.number("stiffness", positive=True), t.number("reference_strain"),
+                                        t.number("reference_length_m", positive=True)))
         if not stabs[-1].reference_strain > -1.0:
             raise t._err("reference_strain", f"must exceed -1, got {stabs[-1].reference_strain}")
         t.done()

@@ -252,6 +252,7 @@ def _write(tmp_path, text):
     (lambda t: _set(t, "facets.medial", "normal", "[-1.0, 0.1, 0.0]"), "facets.medial.normal"),
     (lambda t: _set(t, "groove.lateral", "theta_range_rad", "[1.0, 0.5]"), "groove.lateral.theta_range_rad"),
     (lambda t: _set(t, "patellar_ligament", "length_zero_pose_m", "inf"), "patellar_ligament.length_zero_pose_m"),
+    (lambda t: _set(t, "stabilizers.mPFL", "stiffness", "-900.0"), "stabilizers.mPFL.stiffness"),
     (lambda t: re.sub(r"\ncoefficients_m = \[", "\ncoefficients_m = [1.0, ", t, count=1), "groove.medial.coefficients_m"),
 ])
 def test_bad_file_raises_parameter_error_naming_field_and_file(tmp_path, edit, field):
