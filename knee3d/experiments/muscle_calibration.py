@@ -198,14 +198,8 @@ class TorqueModel:
 
 def model_torques(params, muscle_set, pf_geometry, angles, options=SolverOptions()):
     """Torques (N m) of both tasks at ``angles`` (deg) by continuation sweeps, and the number of failed angles."""
-    knee = IsometricKnee(params, muscle_set, pf_geometry)
-    out, failed = {}, 0
-    for task in TASKS:
-        sw = isometric_sweep(knee, IsometricTask(task), angles, options)
-        v = np.array([r.torque_Nm if r.converged else np.nan for r in sw.results])
-        failed += int(np.sum(~np.isfinite(v)))
-        out[task] = v
-    return out, failed
+    torques, _ = TorqueModel(params, muscle_set, pf_geometry, angles, options).solve(np.ones(len(PARAMETER_NAMES)))
+    return torques, sum(int(np.sum(~np.isfinite(v))) for v in torques.values())
 
 
 # Coarse start (stage 1): the scales that move the curves most, on a grid; the best fully converged
