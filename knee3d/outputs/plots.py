@@ -44,10 +44,7 @@ def plot_laxity(result, path, targets=None):
     ax2.set_title("ligament forces under the load")
     ax2.legend(fontsize=7, ncol=2)
     ax2.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return Path(path)
+    return _save(plt, fig, path)
 
 
 def plot_passive(rows, path):
@@ -82,10 +79,7 @@ def plot_passive(rows, path):
     ax.set_ylabel("N")
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return Path(path)
+    return _save(plt, fig, path)
 
 
 def plot_calibration(res, path, targets=None, before=None, after=None):
@@ -114,10 +108,7 @@ def plot_calibration(res, path, targets=None, before=None, after=None):
         ax.set_ylabel(LAXITY_TESTS[test].displacement_unit)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return Path(path)
+    return _save(plt, fig, path, dpi=110)
 
 
 def _col(rows, key):
@@ -184,10 +175,7 @@ def plot_sweep_forces(tables: dict, path):
             ax.set_xlabel("flexion (deg)")
             ax.grid(alpha=0.3)
             ax.legend(fontsize=7, ncol=2)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return Path(path)
+    return _save(plt, fig, path, dpi=110)
 
 
 def plot_muscle_calibration(res, path):
