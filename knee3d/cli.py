@@ -271,9 +271,9 @@ def build_parser() -> argparse.ArgumentParser:
     common(sp)
     sp.set_defaults(func=cmd_laxity)
 
-    def isometric_common(sp):
+    def isometric_common(sp, muscles_default="the packaged muscles"):
         sp.add_argument("--params", default=None, help="knee parameter TOML file (default: the packaged knee)")
-        sp.add_argument("--muscles", default=None, help="muscle TOML file (default: the packaged muscles)")
+        sp.add_argument("--muscles", default=None, help=f"muscle TOML file (default: {muscles_default})")
         sp.add_argument("--patellofemoral", default=None, help="patellofemoral TOML file (default: packaged)")
         sp.add_argument("--pad-distance", type=float, default=0.35, help="pad distance below the knee, m (default 0.35)")
 
@@ -297,7 +297,7 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--angles", default="0:90:5", help="sweep angles of the fit, deg (default 0:90:5, the grid of reproduce)")
     sp.add_argument("--targets", default=None, help="torque targets CSV (default: the packaged human data)")
     sp.add_argument("--max-evaluations", type=int, default=120, help="limit on Levenberg-Marquardt trial evaluations (each: both sweeps), after the start grid")
-    isometric_common(sp)
+    isometric_common(sp, "the uncalibrated Lenhart 2015 base, the start of the fit")
     sp.set_defaults(func=cmd_calibrate_muscles)
 
     sp = sub.add_parser("calibrate-ligaments", help="fit ligament reference strains to laxity data")

@@ -182,14 +182,16 @@ class IsometricKnee:
 
     # ------------------------------------------------------------------------------------------
     def activation(self, task: IsometricTask, moment_arms_flexion: np.ndarray) -> np.ndarray:
-        """a = 1 for the task's agonists, ``cocontraction`` for the others. Muscles of neither
+        """a = 1 for the task's agonists, ``cocontraction`` for the others, and at least the muscle
+        model's ``minimum_activation``. Muscles of neither
         fixed group (TFL) count as agonists where their flexion moment arm (-dL/dphi) points in
         the task's direction at the start pose."""
         ago = self._ext if task.name == "extension" else self._flex
         other = ~(self._ext | self._flex)
         direction = -task.sign  # extension: negative flexion moment arm
         ago = ago | (other & (np.sign(moment_arms_flexion) == direction))
-        return np.where(ago, 1.0, task.cocontraction)
+        # the muscle model's activation lower bound (lenhart2015.osim: 0.01) holds for passive muscles too
+        return np.maximum(np.where(ago, 1.0, task.cocontraction), self.muscle_set.hill.minimum_activation)
 
     def q_from_z(self, z, flexion_rad) -> np.ndarray:
         q = np.zeros(NQ)
@@ -567,7 +569,8 @@ def solve_isometric(knee: IsometricKnee, task: IsometricTask, flexion_rad: float
             raise Knee3dError(f"cannot classify agonists at the start pose: {exc}") from exc
         activation = knee.activation(task, ma)
     unloaded = False
-    passive_quads = not np.any(activation[knee._ext])  # only passive quadriceps can be slack
+    # only quadriceps that are not agonists can be slack (passive: at most the activation lower bound)
+    passive_quads = bool(np.all(activation[knee._ext] <= knee.muscle_set.hill.minimum_activation))
 
     def try_unloaded(z_start):
         z_u, o = _solve_unloaded(knee, task, flexion_rad, z_start, activation, options)

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import math
 import tomllib
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 from importlib import resources
 from pathlib import Path
 
@@ -74,21 +74,59 @@ class MuscleParameters:
     points: tuple[PathPoint, ...]
     wraps: tuple[WrapAssignment, ...] = ()
     opensim_name: str = ""
+    # this muscle's passive fibre strain at one normalized force (None: the [hill] value); the Lenhart
+    # 2015 file sets 2.0 for the quadriceps and gastrocnemii and leaves OpenSim's 0.7 for the others
+    passive_strain_at_one_norm_force: float | None = None
+
+
+CURVES = ("millard2012", "thelen2003")
 
 
 @dataclass(frozen=True)
 class HillConstants:
-    """Curve constants of the isometric Hill model (Thelen 2003; linear tendon).
+    """Curve constants of the isometric Hill model (linear tendon; docs/muscles.md).
 
-    f_L = exp(-(l-1)^2 / active_force_length_width); f_PE = (exp(k (l-1)/eps0_M) - 1)/(exp(k) - 1)
-    for l > 1 with k = passive_force_shape, eps0_M = passive_strain_at_one_norm_force; tendon
-    f_T = (l_T/l_Ts - 1)/tendon_strain_at_one_norm_force for l_T > l_Ts, else 0.
+    ``curves = "millard2012"``: the normalized curves of OpenSim's Millard2012EquilibriumMuscle
+    (Millard et al. 2013, J Biomech Eng 135:021005), the curves of the source model lenhart2015.osim:
+    ActiveForceLengthCurve (``active_*``: min/transition/max normalized fibre length, shallow
+    ascending slope, minimum value) and FiberForceLengthCurve (strain 0 at zero force,
+    ``passive_strain_at_one_norm_force`` at one), quintic Bezier curves (knee3d.muscle_curves).
+    ``curves = "thelen2003"``: f_L = exp(-(l-1)^2 / active_force_length_width),
+    f_PE = (exp(k (l-1)/eps0_M) - 1)/(exp(k) - 1) for l > 1, k = passive_force_shape.
+    Both: tendon f_T = (l_T/l_Ts - 1)/tendon_strain_at_one_norm_force for l_T > l_Ts, else 0; and the
+    activation used is max(a, minimum_activation) (Millard's activation lower bound).
     """
 
+    curves: str = "thelen2003"
     active_force_length_width: float = 0.45
     passive_force_shape: float = 5.0
     passive_strain_at_one_norm_force: float = 0.6
     tendon_strain_at_one_norm_force: float = 0.033
+    minimum_activation: float = 0.0
+    active_min_norm_fiber_length: float = 0.4441
+    active_transition_norm_fiber_length: float = 0.73
+    active_max_norm_fiber_length: float = 1.8123
+    active_shallow_ascending_slope: float = 0.8616
+    active_minimum_value: float = 0.1
+
+    def __post_init__(self):
+        """Validation naming the field: a known curve family, finite numbers, minimum_activation in
+        [0, 1), active_minimum_value >= 0, every other constant > 0."""
+        if self.curves not in CURVES:
+            raise ParameterError(f"hill.curves: must be one of {CURVES}, got {self.curves!r}")
+        for f in fields(self):
+            if f.name == "curves":
+                continue
+            v = getattr(self, f.name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise ParameterError(f"hill.{f.name}: must be a finite number, got {v!r}")
+            if f.name in ("minimum_activation", "active_minimum_value"):
+                if v < 0:
+                    raise ParameterError(f"hill.{f.name}: must be >= 0, got {v!r}")
+            elif v <= 0:
+                raise ParameterError(f"hill.{f.name}: must be > 0, got {v!r}")
+        if self.minimum_activation >= 1.0:
+            raise ParameterError(f"hill.minimum_activation: must be < 1, got {self.minimum_activation!r}")
 
 
 @dataclass(frozen=True)
@@ -183,6 +221,8 @@ def _validate_muscle(m: MuscleParameters, src: str, wraps: dict):
     _number(m.max_isometric_force, src, f"{w}.max_isometric_force", positive=True)
     _number(m.optimal_fiber_length, src, f"{w}.optimal_fiber_length", positive=True)
     _number(m.tendon_slack_length, src, f"{w}.tendon_slack_length", positive=True)
+    if m.passive_strain_at_one_norm_force is not None:
+        _number(m.passive_strain_at_one_norm_force, src, f"{w}.passive_strain_at_one_norm_force", positive=True)
     a = _number(m.pennation_angle_at_optimal, src, f"{w}.pennation_angle_at_optimal", nonneg=True)
     if a >= math.pi / 2:
         raise _err(src, f"{w}.pennation_angle_at_optimal", f"must be < 90 deg, got {math.degrees(a)!r} deg")
@@ -230,8 +270,8 @@ def _parse_wrap(name: str, t: dict, src: str) -> WrapObject:
 
 
 _MUSCLE_KEYS = {"opensim_name", "max_isometric_force", "optimal_fiber_length", "tendon_slack_length",
-                "pennation_angle_at_optimal_deg", "points", "wraps"}
-_MUSCLE_REQUIRED = _MUSCLE_KEYS - {"opensim_name", "wraps"}
+                "pennation_angle_at_optimal_deg", "points", "wraps", "passive_strain_at_one_norm_force"}
+_MUSCLE_REQUIRED = _MUSCLE_KEYS - {"opensim_name", "wraps", "passive_strain_at_one_norm_force"}
 
 
 def _parse_muscle(name: str, t: dict, src: str) -> MuscleParameters:
@@ -262,7 +302,34 @@ def _parse_muscle(name: str, t: dict, src: str) -> MuscleParameters:
         pennation_angle_at_optimal=math.radians(_number(
             t["pennation_angle_at_optimal_deg"], src, f"{where}.pennation_angle_at_optimal_deg", nonneg=True)),
         points=tuple(points), wraps=tuple(wraps), opensim_name=str(t.get("opensim_name", "")),
+        passive_strain_at_one_norm_force=_number(
+            t["passive_strain_at_one_norm_force"], src, f"{where}.passive_strain_at_one_norm_force", positive=True)
+        if "passive_strain_at_one_norm_force" in t else None,
     )
+
+
+_HILL_COMMON = {"passive_strain_at_one_norm_force", "tendon_strain_at_one_norm_force"}
+_HILL_KEYS = {"thelen2003": _HILL_COMMON | {"active_force_length_width", "passive_force_shape"},
+              "millard2012": _HILL_COMMON | {"active_min_norm_fiber_length", "active_transition_norm_fiber_length",
+                                             "active_max_norm_fiber_length", "active_shallow_ascending_slope",
+                                             "active_minimum_value"}}
+
+
+def _parse_hill(h: dict, src: str) -> HillConstants:
+    """[hill]: ``curves`` (default thelen2003, the files before 2026-12-14), that family's constants,
+    and an optional ``minimum_activation`` in [0, 1)."""
+    if not isinstance(h, dict):
+        raise _err(src, "hill", "expected a table")
+    curves = h.get("curves", "thelen2003")
+    if curves not in CURVES:
+        raise _err(src, "hill.curves", f"must be one of {CURVES}, got {curves!r}")
+    keys = _HILL_KEYS[curves]
+    _keys(h, keys | {"curves", "minimum_activation"}, keys, src, "hill")
+    values = {k: _number(h[k], src, f"hill.{k}") for k in keys | ({"minimum_activation"} & set(h))}
+    try:
+        return HillConstants(curves=curves, **values)
+    except ParameterError as exc:
+        raise ParameterError(f"{src}: {exc}") from exc
 
 
 def load_muscle_set(path: str | Path | None = None) -> MuscleSet:
@@ -282,11 +349,7 @@ def load_muscle_set(path: str | Path | None = None) -> MuscleSet:
         raise ParameterError(f"{src}: invalid TOML: {exc}") from exc
     _keys(data, {"source", "shank", "hill", "wrap_objects", "muscles"}, {"muscles", "hill"}, src, "top level")
 
-    h = data["hill"]
-    hill_keys = {"active_force_length_width", "passive_force_shape", "passive_strain_at_one_norm_force",
-                 "tendon_strain_at_one_norm_force"}
-    _keys(h, hill_keys, hill_keys, src, "hill")
-    hill = HillConstants(**{k: _number(v, src, f"hill.{k}", positive=True) for k, v in h.items()})
+    hill = _parse_hill(data["hill"], src)
 
     shank = None
     if "shank" in data:

@@ -39,6 +39,7 @@ import numpy as np
 
 from .errors import Knee3dError
 from .kinematics import NQ, KinematicState, lu_solve_kernel
+from .muscle_curves import active_force_length_curve, bezier_value, fiber_force_length_curve
 from .muscle_parameters import HillConstants, MuscleSet
 
 # compiled kernels: cached on disk (first use in a fresh checkout compiles them once); IEEE division
@@ -1466,7 +1467,7 @@ class MusclePaths:
 
 
 # ----------------------------------------------------------------------------------------------
-# Hill-type musculotendon model, isometric (Zajac 1989; Thelen 2003 curves; linear tendon)
+# Hill-type musculotendon model, isometric (Zajac 1989; Millard 2012 or Thelen 2003 curves; linear tendon)
 
 def active_force_length(l_norm, width):
     """Thelen (2003) active force-length Gaussian f_L = exp(-(l-1)^2/gamma) and df_L/dl."""
@@ -1512,35 +1513,38 @@ class HillSolution:
 class HillModel:
     """Isometric musculotendon equilibrium of all muscles of a :class:`MuscleSet`, vectorized.
 
-    Unknown: tendon force F_T. With c = eps0_T l_Ts / F0 (linear tendon, Zajac 1989; eps0_T =
-    0.033, Thelen 2003), l_T = l_Ts (1 + eps0_T F_T/F0); projected fibre length x = L_MT - l_T;
+    Unknown: tendon force F_T. With c = eps0_T l_Ts / F0 (linear tendon, Zajac 1989; eps0_T the
+    tendon strain at F0); l_T = l_Ts (1 + eps0_T F_T/F0); projected fibre length x = L_MT - l_T;
     constant-thickness pennation l_M = sqrt(w^2 + x^2), w = l0 sin(alpha0), cos(alpha) = x/l_M;
-    fibre force F_M = F0 (a f_L(l_M/l0) + f_PE(l_M/l0)). The isometric equation is
+    fibre force F_M = F0 (a f_L(l_M/l0) + f_PE(l_M/l0)) with the curves of ``hill.curves``
+    (Millard 2012 Bezier curves, knee3d.muscle_curves, or Thelen 2003). The isometric equation is
     f(F_T, L_MT, a) = F_T - F_M cos(alpha) = 0 (slack tendon, L_MT <= l_Ts: F_T = 0).
     """
 
     def __init__(self, muscle_set: MuscleSet):
         ms = muscle_set.muscles
         self.names = muscle_set.names
-        self.hill: HillConstants = muscle_set.hill
+        h = self.hill = muscle_set.hill
         self.F0 = np.array([m.max_isometric_force for m in ms])
         self.l0 = np.array([m.optimal_fiber_length for m in ms])
         self.lts = np.array([m.tendon_slack_length for m in ms])
         self.alpha0 = np.array([m.pennation_angle_at_optimal for m in ms])
         self.width = self.l0 * np.sin(self.alpha0)
+        self.passive_strain = np.array([h.passive_strain_at_one_norm_force if m.passive_strain_at_one_norm_force is None
+                                        else m.passive_strain_at_one_norm_force for m in ms])
+        self._curves = _curve_arrays(h, self.passive_strain)
 
     def fiber_force_along_tendon(self, x, activation):
         """F_M cos(alpha) as a function of the projected fibre length x, and its x-derivative."""
-        h = self.hill
-        lm = np.sqrt(self.width ** 2 + x ** 2)
-        ln = lm / self.l0
-        fl, dfl = active_force_length(ln, h.active_force_length_width)
-        fp, dfp = passive_force_length(ln, h.passive_force_shape, h.passive_strain_at_one_norm_force)
-        fn = activation * fl + fp
-        dfn = activation * dfl + dfp
-        cos = x / lm
-        F = self.F0 * fn * cos
-        dF = self.F0 * (dfn * cos * cos / self.l0 + fn * self.width ** 2 / lm ** 3)
+        x = np.asarray(x, float)
+        a = np.broadcast_to(np.asarray(activation, float), self.F0.shape)
+        F = np.empty(self.F0.shape)
+        dF = np.empty(self.F0.shape)
+        kind, consts, act, pas = self._curves
+        for m in range(F.size):
+            F[m], dF[m] = _fiber_force_scalar(x[m], a[m], self.F0[m], self.l0[m], self.width[m], kind, consts,
+                                              self.passive_strain[m], act[0], act[1], act[2], pas[0][m], pas[1][m],
+                                              pas[2][m])
         return F, dF
 
     def residual(self, tendon_force, length, activation):
@@ -1563,16 +1567,16 @@ class HillModel:
         a = np.asarray(activation, float)
         if a.size and (a.min() < 0 or a.max() > 1):
             raise ValueError("activation must lie in [0, 1]")
-        h = self.hill
         # F0 and lts are read at every call (the muscle calibration changes them in place)
         F0, l0, lts, width = (np.asarray(v, float) for v in (self.F0, self.l0, self.lts, self.width))
         if L.shape != F0.shape:
             L = np.broadcast_to(L, F0.shape)
         if a.shape != F0.shape:
             a = np.broadcast_to(a, F0.shape)
-        curves = (h.tendon_strain_at_one_norm_force, h.active_force_length_width, h.passive_force_shape,
-                  h.passive_strain_at_one_norm_force, PASSIVE_ONSET_BLEND)
-        out = _hill_solve_kernel(L, a, F0, l0, lts, width, curves, float(tol), int(max_iter))
+        kind, consts, act, pas = self._curves
+        out = _hill_solve_kernel(L, a, F0, l0, lts, width, float(self.hill.tendon_strain_at_one_norm_force), kind,
+                                 consts, self.passive_strain, act[0], act[1], act[2], pas[0], pas[1], pas[2],
+                                 float(tol), int(max_iter))
         F, dFdL, lm, alpha, lt, ln, r, converged, it = out
         if strict and not np.all(converged):
             bad = [n for n, ok in zip(self.names, converged) if not ok]
@@ -1582,24 +1586,52 @@ class HillModel:
                             tendon_length=lt, normalized_fiber_length=ln, converged=converged, iterations=int(it))
 
 
+THELEN, MILLARD = 0, 1
+
+
+def _ends(curve) -> np.ndarray:
+    return np.array([curve.x_start, curve.x_end, curve.y_start, curve.y_end, curve.slope_start, curve.slope_end])
+
+
+def _curve_arrays(h: HillConstants, passive_strain: np.ndarray):
+    """The curve data the kernels read: (kind, Thelen constants, active (xp, yp, ends), passive
+    (xp, yp, ends) stacked per muscle); the Bezier arrays are 1-section dummies for Thelen."""
+    consts = np.array([h.active_force_length_width, h.passive_force_shape, PASSIVE_ONSET_BLEND,
+                       math.expm1(h.passive_force_shape)])
+    if h.curves == "thelen2003":
+        d = np.zeros((1, 6))
+        n = passive_strain.size
+        return THELEN, consts, (d, d, np.zeros(6)), (np.zeros((n, 1, 6)), np.zeros((n, 1, 6)), np.zeros((n, 6)))
+    act = active_force_length_curve(h.active_min_norm_fiber_length, h.active_transition_norm_fiber_length,
+                                    h.active_max_norm_fiber_length, h.active_shallow_ascending_slope,
+                                    h.active_minimum_value)
+    pas = [fiber_force_length_curve(0.0, float(e)) for e in passive_strain]
+    return (MILLARD, consts, (np.ascontiguousarray(act.x_points), np.ascontiguousarray(act.y_points), _ends(act)),
+            (np.stack([c.x_points for c in pas]), np.stack([c.y_points for c in pas]), np.stack([_ends(c) for c in pas])))
+
+
 @_jit
-def _fiber_force_scalar(x, a, F0, l0, w, fl_width, pe_shape, pe_strain, blend, pe_den):
-    """Scalar form of :meth:`HillModel.fiber_force_along_tendon` (same expressions, same order)."""
+def _fiber_force_scalar(x, a, F0, l0, w, kind, consts, pe_strain, axp, ayp, aend, pxp, pyp, pend):
+    """F_M cos(alpha) and its x-derivative for one muscle (the expressions of the class docstring)."""
     lm = math.sqrt(w * w + x * x)
     ln = lm / l0
-    dl = ln - 1.0
-    fl = math.exp(-(dl * dl) / fl_width)
-    dfl = -2.0 * dl / fl_width * fl
-    b = blend
-    if dl >= b:
-        zz, dz = dl, 1.0
-    elif dl <= -b:
-        zz, dz = 0.0, 0.0
+    if kind == MILLARD:
+        fl, dfl, _ = bezier_value(axp, ayp, aend[0], aend[1], aend[2], aend[3], aend[4], aend[5], ln)
+        fp, dfp, _ = bezier_value(pxp, pyp, pend[0], pend[1], pend[2], pend[3], pend[4], pend[5], ln)
     else:
-        zz, dz = (dl + b) * (dl + b) / (4 * b), (dl + b) / (2 * b)
-    ex = math.exp(pe_shape * zz / pe_strain)
-    fp = (ex - 1.0) / pe_den
-    dfp = pe_shape / pe_strain * ex / pe_den * dz
+        fl_width, pe_shape, b, pe_den = consts[0], consts[1], consts[2], consts[3]
+        dl = ln - 1.0
+        fl = math.exp(-(dl * dl) / fl_width)
+        dfl = -2.0 * dl / fl_width * fl
+        if dl >= b:
+            zz, dz = dl, 1.0
+        elif dl <= -b:
+            zz, dz = 0.0, 0.0
+        else:
+            zz, dz = (dl + b) * (dl + b) / (4 * b), (dl + b) / (2 * b)
+        ex = math.exp(pe_shape * zz / pe_strain)
+        fp = (ex - 1.0) / pe_den
+        dfp = pe_shape / pe_strain * ex / pe_den * dz
     fn = a * fl + fp
     dfn = a * dfl + dfp
     cos = x / lm
@@ -1609,13 +1641,10 @@ def _fiber_force_scalar(x, a, F0, l0, w, fl_width, pe_shape, pe_strain, blend, p
 
 
 @_jit
-def _hill_solve_kernel(L, act, F0, l0, lts, width, curves, tol, max_iter):
-    """The safeguarded Newton of :meth:`HillModel.solve`, muscle by muscle.
-
-    Each muscle follows exactly the iterates of the former vectorized loop (a muscle froze once
-    converged); the reported iteration count is the loop index at which the last muscle converged
-    (1 if all are slack, ``max_iter`` if one never does)."""
-    eps, fl_width, pe_shape, pe_strain, blend = curves
+def _hill_solve_kernel(L, act, F0, l0, lts, width, eps, kind, consts, pe_strain, axp, ayp, aend, pxp, pyp, pend,
+                       tol, max_iter):
+    """The safeguarded Newton of :meth:`HillModel.solve`, muscle by muscle; the reported iteration
+    count is the largest over the muscles (1 if all are slack, ``max_iter`` if one never does)."""
     n = L.shape[0]
     F_out = np.empty(n)
     dF_out = np.empty(n)
@@ -1625,7 +1654,6 @@ def _hill_solve_kernel(L, act, F0, l0, lts, width, curves, tol, max_iter):
     ln_out = np.empty(n)
     r_out = np.empty(n)
     conv = np.empty(n, dtype=np.bool_)
-    pe_den = math.expm1(pe_shape)
     it_all = 1
     for m in range(n):
         c = eps * lts[m] / F0[m]
@@ -1634,8 +1662,8 @@ def _hill_solve_kernel(L, act, F0, l0, lts, width, curves, tol, max_iter):
         hi = 0.0 if slack else (L[m] - lts[m]) / c
         F = 0.0 if slack else 0.5 * hi
         # start from the rigid-tendon estimate when it lies inside the bracket
-        Fr, _ = _fiber_force_scalar(max(L[m] - lts[m], 0.0), act[m], F0[m], l0[m], width[m], fl_width, pe_shape,
-                                    pe_strain, blend, pe_den)
+        Fr, _ = _fiber_force_scalar(max(L[m] - lts[m], 0.0), act[m], F0[m], l0[m], width[m], kind, consts,
+                                    pe_strain[m], axp, ayp, aend, pxp[m], pyp[m], pend[m])
         if Fr > lo and Fr < hi:
             F = Fr
         k = 1
@@ -1643,8 +1671,8 @@ def _hill_solve_kernel(L, act, F0, l0, lts, width, curves, tol, max_iter):
             k = max_iter
             for it in range(1, max_iter + 1):
                 x = L[m] - lts[m] - c * F
-                Fa, dFa = _fiber_force_scalar(x, act[m], F0[m], l0[m], width[m], fl_width, pe_shape, pe_strain,
-                                              blend, pe_den)
+                Fa, dFa = _fiber_force_scalar(x, act[m], F0[m], l0[m], width[m], kind, consts, pe_strain[m], axp,
+                                              ayp, aend, pxp[m], pyp[m], pend[m])
                 r = F - Fa
                 if abs(r) <= tol * F0[m]:
                     k = it
@@ -1660,8 +1688,8 @@ def _hill_solve_kernel(L, act, F0, l0, lts, width, curves, tol, max_iter):
                 F = Fn
         it_all = max(it_all, k)
         x = L[m] - lts[m] - c * F
-        Fa, dFa = _fiber_force_scalar(x, act[m], F0[m], l0[m], width[m], fl_width, pe_shape, pe_strain, blend,
-                                      pe_den)
+        Fa, dFa = _fiber_force_scalar(x, act[m], F0[m], l0[m], width[m], kind, consts, pe_strain[m], axp, ayp, aend,
+                                      pxp[m], pyp[m], pend[m])
         r = F - Fa
         r_out[m] = r
         conv[m] = slack or abs(r) <= tol * F0[m]

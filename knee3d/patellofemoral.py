@@ -70,8 +70,9 @@ _MAX_STEP_Z = 0.004  # m per Newton step
 class PolarQuarticSurface:
     """Groove portion rho = P4(theta, z) about the axis (x_c, y_c) parallel to z (see module doc).
 
-    ``theta_range_rad`` and ``z_range_m`` bound the fitted data and ``support_*`` give its z
-    extent in theta bins (the surface is defined beyond them, but only fitted inside).
+    ``theta_range_rad`` and ``z_range_m`` bound the fitted domain and ``support_*`` give its z
+    extent in theta bins: the convex hull of the data, plus the medial rim band that the fit
+    constrains (docs/patellofemoral.md); the surface is defined beyond, but only fitted inside.
     """
 
     name: str
@@ -164,7 +165,7 @@ class PolarQuarticSurface:
         return x.reshape(sh + (3,)), xu.reshape(sh + (3, 2)), xuu.reshape(sh + (3, 2, 2))
 
     def contains(self, theta, z, margin_m: float = 0.0):
-        """True where (theta, z) lies on the fitted data: theta in theta_range and z within the
+        """True where (theta, z) lies in the fitted domain: theta in theta_range and z within the
         support's z extent (linear in theta between bin centres), widened by ``margin_m``."""
         theta, z = np.asarray(theta, float), np.asarray(z, float)
         t0, t1 = self.theta_range_rad

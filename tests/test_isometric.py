@@ -74,6 +74,20 @@ def test_torque_is_the_weight_corrected_pad_moment(iknee, extension45):
     np.testing.assert_allclose(r.torque_Nm, expected, rtol=1e-6)
 
 
+def test_passive_muscles_carry_the_activation_lower_bound(params):
+    """lenhart2015.osim's minimum_activation (0.01) is the floor of every muscle's activation: the
+    antagonists of a task get max(cocontraction, 0.01), the agonists 1."""
+    from knee3d.muscle_parameters import base_muscle_file
+    knee = IsometricKnee(params, load_muscle_set(base_muscle_file()), load_patellofemoral())
+    assert knee.muscle_set.hill.minimum_activation == 0.01
+    ext = np.array([n in ("RF", "VMED", "VINT", "VLAT") for n in knee.muscle_names])
+    ma = np.where(ext, -0.04, 0.03)  # flexion moment arms: extensors negative, flexors (and TFL) positive
+    a = knee.activation(IsometricTask("flexion"), ma)
+    assert np.all(a[ext] == 0.01) and np.all(a[~ext] == 1.0)
+    a = knee.activation(IsometricTask("extension", cocontraction=0.2), ma)
+    assert np.all(a[ext] == 1.0) and np.all(a[~ext] == 0.2)
+
+
 def test_unknown_task_is_rejected():
     from knee3d.errors import Knee3dError
     with pytest.raises(Knee3dError, match="valid tasks"):
@@ -131,8 +145,19 @@ def test_antagonist_homotopy_reaches_the_passive_equilibrium(params):
     from knee3d.experiments.muscle_calibration import apply_scales
     from knee3d.muscle_parameters import base_muscle_file, load_muscle_set
     from knee3d.patellofemoral import load_patellofemoral
+    import dataclasses
+    from knee3d.muscle_parameters import HillConstants
+    # Thelen curves with no activation floor: the state the homotopy exists for
     base = load_muscle_set(base_muscle_file())
-    x = np.array([2.07, 0.80, 1.3756, 1.0467, 1.0819, 1.0117, 1.0163])
+    base = dataclasses.replace(base, hill=HillConstants(), muscles=tuple(
+        dataclasses.replace(m, passive_strain_at_one_norm_force=None) for m in base.muscles))
+    from knee3d.experiments.muscle_calibration import PARAMETER_NAMES
+    scales = {"max_isometric_force_scale_extensors": 2.07, "max_isometric_force_scale_flexors": 0.80,
+              "tendon_slack_length_scale_vastus_medialis": 1.3756, "tendon_slack_length_scale_vastus_intermedius": 1.3756,
+              "tendon_slack_length_scale_vastus_lateralis": 1.3756, "tendon_slack_length_scale_rectus_femoris": 1.0467,
+              "tendon_slack_length_scale_hamstrings": 1.0819, "tendon_slack_length_scale_gastrocnemii": 1.0117,
+              "tendon_slack_length_scale_others": 1.0163}
+    x = np.array([scales[n] for n in PARAMETER_NAMES])
     knee = IsometricKnee(params, apply_scales(base, x), load_patellofemoral())
     task, phi = IsometricTask("flexion"), np.radians(45.0)
     from knee3d.equilibrium import SolverOptions

@@ -8,6 +8,10 @@ from knee3d.muscle_parameters import base_muscle_file, load_muscle_set
 from knee3d.patellofemoral import load_patellofemoral
 
 N = len(PARAMETER_NAMES)
+EXT, FLEX, VMED, VINT, VLAT, RF = (PARAMETER_NAMES.index(n) for n in (
+    "max_isometric_force_scale_extensors", "max_isometric_force_scale_flexors",
+    "tendon_slack_length_scale_vastus_medialis", "tendon_slack_length_scale_vastus_intermedius",
+    "tendon_slack_length_scale_vastus_lateralis", "tendon_slack_length_scale_rectus_femoris"))
 
 
 @pytest.fixture(scope="module")
@@ -19,7 +23,7 @@ def test_torque_derivatives_match_resolved_finite_differences(torque_model):
     """d(torque)/d(scale) from the implicit function theorem at the converged equilibria equals
     central differences of torques re-solved at perturbed scales (both tasks, two angles)."""
     x = np.ones(N)
-    x[0], x[4] = 1.1, 0.95  # off the base point, so that the scale bookkeeping is exercised
+    x[EXT], x[VLAT] = 1.1, 0.95  # off the base point, so that the scale bookkeeping is exercised
     _, trial = torque_model.solve(x)
     torque_model.accept(trial)
     J = torque_model.jacobian(trial)
@@ -38,7 +42,7 @@ def test_torque_derivatives_match_resolved_finite_differences(torque_model):
 def test_warm_started_torques_equal_cold_sweeps(params, torque_model):
     """Warm starts from another trial point reach the same equilibria as continuation sweeps."""
     x = np.ones(N)
-    x[1], x[3] = 0.9, 1.05
+    x[FLEX], x[VINT] = 0.9, 1.05
     torque_model.accept(torque_model.solve(np.ones(N))[1])
     warm, _ = torque_model.solve(x, cold_fallback=False)
     cold, failed = model_torques(params, apply_scales(torque_model.base, x), load_patellofemoral(), [45.0, 75.0])
@@ -50,32 +54,39 @@ def test_warm_started_torques_equal_cold_sweeps(params, torque_model):
 def test_calibration_recovers_known_scales(params):
     """Torques made by the model itself with known scales: the fit from the unscaled muscles
     recovers them (all residuals vanish; the weak slack prior is switched off by a huge SD, so the
-    10 torques must determine the 7 scales)."""
+    torques alone must determine the 4 scales fitted; the three vasti slack lengths together are
+    only weakly identifiable from torques, which is what the prior is for)."""
     muscles = load_muscle_set(base_muscle_file())
     pf = load_patellofemoral()
     truth = np.ones(N)
-    truth[:3] = [1.15, 0.9, 1.04]  # extensor and flexor force scales, vasti slack length
-    angles = np.array([20.0, 40.0, 50.0, 60.0, 90.0])
+    known = [EXT, FLEX, VMED, VLAT]
+    truth[known] = [1.15, 0.9, 1.03, 1.06]  # extensor and flexor force scales, two vasti slack lengths
+    angles = np.array([0.0, 20.0, 40.0, 50.0, 60.0, 75.0, 90.0])
     model, failed = model_torques(params, apply_scales(muscles, truth), pf, angles)
     assert failed == 0
     targets = {t: {"flexion_deg": angles, "mean": model[t], "sd": np.full(len(angles), 5.0)} for t in model}
-    res = calibrate_muscles(params, muscles, pf, targets, angles, slack_prior_sd=1e6, max_evaluations=30,
-                            start_grid=None)
+    res = calibrate_muscles(params, muscles, pf, targets, angles, slack_prior_sd=1e6, max_evaluations=60,
+                            start_grid=None, free=[PARAMETER_NAMES[k] for k in known])
     assert res.success, res.message
     assert res.rms_normalized(res.after) < 1e-3 < res.rms_normalized(res.before)
-    np.testing.assert_allclose(res.x[:3], truth[:3], rtol=1e-3)
+    np.testing.assert_allclose(res.x[known], truth[known], rtol=1e-3)
+    held = np.setdiff1d(np.arange(N), known)
+    np.testing.assert_array_equal(res.x[held], 1.0)
+    with pytest.raises(Knee3dError, match="unknown calibration scale"):
+        calibrate_muscles(params, muscles, pf, targets, angles, free=["tendon_slack_length_scale_vasti"])
 
 
 def test_apply_scales_is_a_copy():
     muscles = load_muscle_set(base_muscle_file())
     x = np.ones(N)
-    x[:4] = [2.0, 0.5, 1.1, 0.9]
+    x[[EXT, FLEX, VLAT, RF]] = [2.0, 0.5, 1.1, 0.9]
     scaled = apply_scales(muscles, x)
     assert scaled.muscle("VLAT").max_isometric_force == 2.0 * muscles.muscle("VLAT").max_isometric_force
     assert scaled.muscle("BFLH").max_isometric_force == 0.5 * muscles.muscle("BFLH").max_isometric_force
     assert scaled.muscle("VLAT").tendon_slack_length == pytest.approx(1.1 * muscles.muscle("VLAT").tendon_slack_length)
     assert scaled.muscle("RF").tendon_slack_length == pytest.approx(0.9 * muscles.muscle("RF").tendon_slack_length)
     assert scaled.muscle("BFLH").tendon_slack_length == muscles.muscle("BFLH").tendon_slack_length
+    assert scaled.muscle("VMED").tendon_slack_length == muscles.muscle("VMED").tendon_slack_length
     assert muscles.muscle("VLAT").max_isometric_force != scaled.muscle("VLAT").max_isometric_force
     with pytest.raises(Knee3dError, match="scales"):
         apply_scales(muscles, np.ones(3))

@@ -62,6 +62,13 @@ def test_default_file_loads(muscle_set):
     ("max_isometric_force = 848.8", "max_isometric_force = 848.8\nmax_force = 1.0", "unknown key"),
     ("tendon_slack_length = 0.3405283560854377", "tendon_slack_length = 0.0",
      "muscles.RF.tendon_slack_length"),
+    ('curves = "millard2012"', 'curves = "hill1938"', "hill.curves"),
+    ("minimum_activation = 0.01  #", "minimum_activation = 1.0  #", "hill.minimum_activation"),
+    ("minimum_activation = 0.01  #", "minimum_activation = -0.01  #", "hill.minimum_activation"),
+    ("active_minimum_value = 0.0", "active_minimum_value = -0.1", "hill.active_minimum_value"),
+    ("active_shallow_ascending_slope = 0.8616", "", r"missing key\(s\) \['active_shallow_ascending_slope'\]"),
+    ("passive_strain_at_one_norm_force = 2.0", "passive_strain_at_one_norm_force = -2.0",
+     "muscles.RF.passive_strain_at_one_norm_force"),
 ])
 def test_bad_file_raises_parameter_error(tmp_path, old, new, field):
     text = base_muscle_file().read_text()
@@ -71,6 +78,34 @@ def test_bad_file_raises_parameter_error(tmp_path, old, new, field):
     with pytest.raises(ParameterError, match=field) as exc:
         load_muscle_set(bad)
     assert str(bad) in str(exc.value)
+
+
+def test_base_file_carries_the_source_models_curves():
+    """lenhart2015.osim: Millard curves, activation floor 0.01, active minimum 0, passive strain 2 for
+    the quadriceps and gastrocnemii (per muscle) and OpenSim's 0.7 for the others."""
+    ms = load_muscle_set(base_muscle_file())
+    assert ms.hill.curves == "millard2012" and ms.hill.minimum_activation == 0.01
+    assert ms.hill.active_minimum_value == 0.0 and ms.hill.passive_strain_at_one_norm_force == 0.7
+    stiff = {"RF", "VMED", "VINT", "VLAT", "GASLAT", "GASMED"}
+    for m in ms.muscles:
+        assert m.passive_strain_at_one_norm_force == (2.0 if m.name in stiff else None), m.name
+    hill = HillModel(ms)
+    np.testing.assert_array_equal(hill.passive_strain, [2.0 if n in stiff else 0.7 for n in ms.names])
+
+
+def test_per_muscle_passive_strain_changes_only_that_muscle(muscle_set):
+    """Stretched passive muscles: a stiffer passive curve (smaller strain at F0) on one muscle
+    raises that muscle's force and leaves the others unchanged."""
+    hill = HillModel(muscle_set)
+    l0 = np.array([m.optimal_fiber_length for m in muscle_set.muscles])
+    lts = np.array([m.tendon_slack_length for m in muscle_set.muscles])
+    L = lts + 1.4 * l0
+    a = np.zeros(13)
+    base = hill.solve(L, a).tendon_force
+    stiffer = HillModel(muscle_set.replace_muscle("VLAT", passive_strain_at_one_norm_force=0.5)).solve(L, a).tendon_force
+    i = muscle_set.names.index("VLAT")
+    assert stiffer[i] > 1.5 * base[i] > 0
+    np.testing.assert_array_equal(np.delete(stiffer, i), np.delete(base, i))
 
 
 def test_missing_muscle(tmp_path):
@@ -244,22 +279,49 @@ def test_against_opensim_fixture(model):
 # ---------------------------------------------------------------------------------- Hill model
 
 def _direct_balance(ms, F_T, L, a):
-    """Force balance written out independently: F_T - F0 (a f_L + f_PE) cos(alpha)."""
+    """Force balance written out independently: F_T - F0 (a f_L + f_PE) cos(alpha), with the curves
+    evaluated through their public forms (Thelen 2003 formulas, or the Millard 2012 BezierCurves that
+    tests/test_muscle_curves.py checks against OpenSim)."""
+    from knee3d.muscle_curves import active_force_length_curve, fiber_force_length_curve
     out = []
     h = ms.hill
+    if h.curves == "millard2012":
+        act = active_force_length_curve(h.active_min_norm_fiber_length, h.active_transition_norm_fiber_length,
+                                        h.active_max_norm_fiber_length, h.active_shallow_ascending_slope,
+                                        h.active_minimum_value)
     for m, F, Lm, am in zip(ms.muscles, F_T, L, a):
         lt = m.tendon_slack_length * (1 + h.tendon_strain_at_one_norm_force * F / m.max_isometric_force)
         w = m.optimal_fiber_length * math.sin(m.pennation_angle_at_optimal)
         lm = math.hypot(w, Lm - lt)
         ln = lm / m.optimal_fiber_length
-        fl = math.exp(-(ln - 1) ** 2 / h.active_force_length_width)
-        b = 0.005  # the documented C1 blend of the passive onset over |l/l0 - 1| < b
-        d = ln - 1
-        z = d if d >= b else (0.0 if d <= -b else (d + b) ** 2 / (4 * b))
-        fp = (math.exp(h.passive_force_shape * z / h.passive_strain_at_one_norm_force) - 1) / (
-            math.exp(h.passive_force_shape) - 1)
+        e0 = h.passive_strain_at_one_norm_force if m.passive_strain_at_one_norm_force is None \
+            else m.passive_strain_at_one_norm_force
+        if h.curves == "millard2012":
+            fl = act.value(ln)[0]
+            fp = fiber_force_length_curve(0.0, e0).value(ln)[0]
+        else:
+            fl = math.exp(-(ln - 1) ** 2 / h.active_force_length_width)
+            b = 0.005  # the documented C1 blend of the passive onset over |l/l0 - 1| < b
+            d = ln - 1
+            z = d if d >= b else (0.0 if d <= -b else (d + b) ** 2 / (4 * b))
+            fp = (math.exp(h.passive_force_shape * z / e0) - 1) / (math.exp(h.passive_force_shape) - 1)
         out.append(F - m.max_isometric_force * (am * fl + fp) * (Lm - lt) / lm)
     return np.array(out)
+
+
+@pytest.fixture(scope="module", params=["millard2012", "thelen2003"])
+def hill_muscles(request, muscle_set):
+    """The muscles with each curve family (Thelen: the Thelen 2003 constants of HillConstants)."""
+    import dataclasses
+    from knee3d.muscle_parameters import HillConstants
+    if request.param == muscle_set.hill.curves:
+        return muscle_set
+    if request.param == "thelen2003":
+        hill = HillConstants()
+    else:
+        hill = HillConstants(curves="millard2012", passive_strain_at_one_norm_force=0.7,
+                             tendon_strain_at_one_norm_force=0.049, minimum_activation=0.01, active_minimum_value=0.0)
+    return dataclasses.replace(muscle_set, hill=hill)
 
 
 def test_passive_onset_blend_is_c1_and_small():
@@ -277,7 +339,8 @@ def test_passive_onset_blend_is_c1_and_small():
 
 
 @pytest.mark.parametrize("a_val", [0.0, 0.3, 1.0])
-def test_hill_solution_satisfies_force_balance(muscle_set, a_val):
+def test_hill_solution_satisfies_force_balance(hill_muscles, a_val):
+    muscle_set = hill_muscles
     hill = HillModel(muscle_set)
     l0 = np.array([m.optimal_fiber_length for m in muscle_set.muscles])
     lts = np.array([m.tendon_slack_length for m in muscle_set.muscles])
@@ -294,7 +357,8 @@ def test_hill_solution_satisfies_force_balance(muscle_set, a_val):
         np.testing.assert_allclose(sol.dforce_dlength, fd, rtol=1e-5, atol=1e-3)
 
 
-def test_hill_slack_tendon_gives_zero_force(muscle_set):
+def test_hill_slack_tendon_gives_zero_force(hill_muscles):
+    muscle_set = hill_muscles
     hill = HillModel(muscle_set)
     lts = np.array([m.tendon_slack_length for m in muscle_set.muscles])
     sol = hill.solve(0.99 * lts, np.ones(13))
@@ -333,3 +397,21 @@ def test_ellipsoid_warm_start_does_not_change_the_result(muscle_set, model):
         np.testing.assert_allclose(a.length, b.length, atol=1e-12)
         np.testing.assert_allclose(a.jacobian, b.jacobian, atol=1e-9)
         np.testing.assert_allclose(a.hessian, b.hessian, atol=1e-6)
+
+
+@pytest.mark.parametrize("changes,field", [
+    ({"curves": "hill1938"}, "hill.curves"), ({"minimum_activation": 1.0}, "hill.minimum_activation"),
+    ({"active_minimum_value": -0.1}, "hill.active_minimum_value"),
+    ({"passive_strain_at_one_norm_force": 0.0}, "hill.passive_strain_at_one_norm_force"),
+    ({"tendon_strain_at_one_norm_force": float("nan")}, "hill.tendon_strain_at_one_norm_force"),
+])
+def test_hill_constants_are_validated(muscle_set, changes, field):
+    """The same checks for a file, dataclasses.replace and a sensitivity-study path."""
+    import dataclasses
+    from knee3d.experiments.sensitivity.model import ModelParameters
+    with pytest.raises(ParameterError, match=field):
+        dataclasses.replace(muscle_set.hill, **changes)
+    (name, value), = changes.items()
+    if name != "curves":
+        with pytest.raises(ParameterError, match=field):
+            ModelParameters.load().with_value(f"muscles.hill.{name}", value)

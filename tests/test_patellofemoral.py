@@ -11,7 +11,9 @@ from knee3d.kinematics import NQ, KneeKinematics, point_jacobians, wrench_genera
 from knee3d.patellofemoral import (FACETS, PatellofemoralContact, default_patellofemoral_path,
                                    load_patellofemoral, seat_patella)
 
-TILT = 0.1  # rad, rotation about the patellar long axis (q[11]) that lets both facets touch (docs)
+TILT = 0.1  # rad, lateral tilt: rotation about the patellar long axis (q[11]) of the track below (docs)
+K_MIN = 5.0  # 1/m, least principal curvature the fit imposes (docs/scripts/fit_patellofemoral.py K_MIN_PER_M)
+CONVEX_GRID = (73, 25)  # (theta, z) nodes of that constraint over each portion's fitted domain (CONVEX_GRID there)
 
 
 @pytest.fixture(scope="module")
@@ -54,7 +56,7 @@ def test_surface_value_gradient_hessian_match_finite_differences(geometry, side,
     on = s.point(th, z)
     np.testing.assert_allclose(s.value(on), 0.0, atol=1e-15)
     for x in on + rng.normal(0, 0.002, on.shape):  # on and off the surface
-        g = _fd(lambda y: s.value(y), x, 1e-6)
+        g = _fd(lambda y: s.value(y), x, 2e-7)  # truncation h^2 |f_xxx| / 6 ~ 1e-10 (P_zzz up to ~4e3 1/m^2)
         np.testing.assert_allclose(s.gradient(x), g, rtol=1e-7, atol=1e-9)
         H = _fd(lambda y: s.gradient(y), x, 1e-6)
         np.testing.assert_allclose(s.hessian(x), H, rtol=1e-6, atol=1e-6 * np.abs(H).max())
@@ -84,6 +86,29 @@ def test_principal_curvatures_of_a_cylinder_profile(geometry):
     k, d1, d2 = cyl.principal_curvatures(cyl.point(0.3, 0.0))
     np.testing.assert_allclose(k, [0.0, 1.0 / R], atol=1e-9)
     assert abs(d1[2]) == pytest.approx(1.0)  # flat along the axis
+
+
+def _domain_grid(s, n):
+    """n[0] angles over the fitted theta range, at each n[1] heights across the support's z extent (the
+    fit's constraint grid for n = CONVEX_GRID)."""
+    tg = np.linspace(*s.theta_range_rad, n[0])
+    lo = np.interp(tg, s.support_theta_rad, s.support_z_min_m)
+    hi = np.interp(tg, s.support_theta_rad, s.support_z_max_m)
+    f = np.linspace(0.0, 1.0, n[1])
+    return np.repeat(tg, n[1]), (lo[:, None] + f[None, :] * (hi - lo)[:, None]).ravel()
+
+
+@pytest.mark.parametrize("side", FACETS)
+def test_shipped_grooves_are_strictly_convex_over_their_fitted_domain(geometry, side):
+    """A flat facet touches only the convex hull, so each portion is fitted convex: k1 >= K_MIN at the fit's
+    grid nodes and halfway between them (the grid refined 2x contains the fit's nodes), by the surface's own
+    curvature (shape operator of the implicit form), independent of the fit's formula."""
+    s = geometry.groove(side)
+    fine = tuple(2 * (m - 1) + 1 for m in CONVEX_GRID)
+    T, Z = _domain_grid(s, fine)
+    assert np.all(s.contains(T, Z, margin_m=1e-12))  # the grid spans the fitted domain (to rounding)
+    k = np.array([s.principal_curvatures(x)[0] for x in s.point(T, Z)])
+    assert k[:, 0].min() >= K_MIN, (k[:, 0].min(), np.degrees(T[k[:, 0].argmin()]), Z[k[:, 0].argmin()])
 
 
 # ---------------------------------------------------------------------------------- geometry
@@ -194,14 +219,13 @@ def test_penetration_is_negative_gap(geometry, kinematics, track):
 # ---------------------------------------------------------------------------------- coverage
 def test_fit_covers_the_track_from_0_to_120_degrees(geometry, kinematics, track):
     """Along a plausible track (patellar flexion 0.7 x knee flexion, 5.7 deg lateral tilt,
-    inextensible patellar ligament) both facets find contact inside the fitted domain."""
+    inextensible patellar ligament) both facets find convex contacts inside the fitted domain."""
     lig = geometry.patellar_ligament
     theta_prev = np.full(2, -np.inf)
     for (q, cs), phi in zip(track, np.arange(0, 121, 10)):
         assert np.all(cs.within_fit), phi
         np.testing.assert_allclose(cs.gap, 0.0, atol=1e-12)
-        if phi >= 10:
-            assert np.all(cs.convex), (phi, cs.curvatures)
+        assert np.all(cs.curvatures[:, 0] >= K_MIN), (phi, cs.curvatures)
         assert np.all(cs.surface_coordinates[:, 0] > theta_prev)  # the contact moves distally
         theta_prev = cs.surface_coordinates[:, 0]
         st = kinematics.compute(q)
@@ -217,10 +241,49 @@ def test_fit_covers_the_track_from_0_to_120_degrees(geometry, kinematics, track)
     assert np.linalg.norm(track[0][0][6:9] - [0.053, 0.005, 0.004]) < 0.002
 
 
+def test_contacts_are_convex_over_widened_tracks(geometry, kinematics):
+    """Patellar tilt 0-0.12 rad, patellar flexion 0.6-1.1 x knee flexion, knee flexion 0-110 deg (the
+    lightly loaded patella of maximum flexion untilts and flexes with the knee): every pose seats and both
+    contacts are strict deepest points. While the patellar flexion is at most 100 deg they lie in the
+    fitted domain, where k1 >= K_MIN; beyond (ratios >= 1 in deep flexion) they run past its
+    distal-posterior end (theta > 140 deg laterally, the notch edge medially) and are still convex."""
+    phis = np.radians(np.arange(0, 111, 5))
+    for tilt in np.linspace(0.0, 0.12, 7):
+        for ratio in np.linspace(0.6, 1.1, 6):
+            contact = PatellofemoralContact(geometry)
+            for phi in phis:
+                q = np.zeros(NQ)
+                q[3], q[11] = phi, tilt
+                q, cs = seat_patella(contact, kinematics, q, flexion_ratio=ratio)
+                where = (tilt, ratio, math.degrees(phi))
+                np.testing.assert_allclose(cs.gap, 0.0, atol=1e-12)
+                assert np.all(cs.convex), (where, cs.curvatures)
+                if ratio * phi <= math.radians(100.0) + 1e-12:
+                    assert np.all(cs.within_fit), (where, cs.surface_coordinates)
+                    assert np.all(cs.curvatures[:, 0] >= K_MIN), (where, cs.curvatures)
+
+
+def test_untilted_medial_facet_rests_on_the_floor_edge(geometry, kinematics, track):
+    """The medial facet (32.3 deg) is steeper than the medial wall and the hull's bridge over the floor (22-30
+    deg): untilted, it rests on the rounded edge of the medial hull at the groove floor (z = 3 mm), lateral of
+    the tilted track's contact, and the contact is convex and inside the fitted domain (the rim band)."""
+    contact = PatellofemoralContact(geometry)
+    floor = geometry.groove("lateral").z_range_m[0]  # the portions split at the groove floor (z = 3 mm)
+    for (_, cs_tilted), phi in zip(track[:10], np.arange(0, 91, 10)):
+        q = np.zeros(NQ)
+        q[3] = math.radians(phi)
+        q, cs = seat_patella(contact, kinematics, q)
+        assert np.all(cs.curvatures[:, 0] >= K_MIN) and np.all(cs.within_fit), (phi, cs.curvatures)
+        z_m = cs.surface_coordinates[0, 1]
+        assert cs_tilted.surface_coordinates[0, 1] < z_m, phi
+        assert abs(z_m - floor) < 0.003, (phi, z_m)  # on the rounded floor edge, within the 3 mm rim band
+
+
 def test_missing_contact_raises_contact_error(geometry, kinematics):
-    """Without lateral tilt the medial facet (32 deg) is steeper than the medial trochlear wall."""
+    """A patella turned round (facets facing away from the groove) has no contact point."""
     q = np.zeros(NQ)
     q[6:9] = [0.053, 0.005, 0.004]
+    q[11] = math.pi
     with pytest.raises(ContactError, match="medial"):
         PatellofemoralContact(geometry).evaluate(kinematics.compute(q))
 

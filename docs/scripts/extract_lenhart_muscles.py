@@ -106,6 +106,30 @@ class Lenhart:
         return out
 
 
+# OpenSim 4.x defaults of the Millard2012EquilibriumMuscle curves (opensim-core ActiveForceLengthCurve.cpp,
+# FiberForceLengthCurve.cpp, TendonForceLengthCurve.cpp): used where the file leaves a property unset
+MILLARD_DEFAULTS = {"min_norm_active_fiber_length": 0.4441, "transition_norm_fiber_length": 0.73,
+                    "max_norm_active_fiber_length": 1.8123, "shallow_ascending_slope": 0.8616,
+                    "fiber_strain_at_one_norm_force": 0.7, "tendon_strain_at_one_norm_force": 0.049}
+ACTIVE_KEYS = {"minimum_value"}
+FIBER_KEYS = {"strain_at_one_norm_force"}
+
+
+def millard_curve_properties(el) -> dict:
+    """The curve properties a Millard2012EquilibriumMuscle element sets; refuses any other than the
+    ones knee3d reads (so a property that would change the curves is never dropped silently)."""
+    act = {c.tag: float(c.text) for c in el.find("ActiveForceLengthCurve")}
+    fib = {c.tag: float(c.text) for c in el.find("FiberForceLengthCurve")}
+    ten = {c.tag: c.text for c in el.find("TendonForceLengthCurve")}
+    if set(act) - ACTIVE_KEYS or set(fib) - FIBER_KEYS:
+        raise ValueError(f"{el.get('name')}: curve properties not handled: {set(act) - ACTIVE_KEYS}, "
+                         f"{set(fib) - FIBER_KEYS}")
+    return {"minimum_activation": float(el.find("minimum_activation").text),
+            "active_minimum_value": act.get("minimum_value", 0.1),
+            "passive_strain": fib.get("strain_at_one_norm_force"),
+            "tendon": ten}
+
+
 def fmt(v) -> str:
     if isinstance(v, (list, tuple, np.ndarray)):
         return "[" + ", ".join(fmt(x) for x in v) + "]"
@@ -174,18 +198,37 @@ def main(argv=None):
         "",
     ]
 
-    # ---- Hill-model constants (knee3d's isometric model; see docs/muscles.md) ----
+    # ---- Hill-model constants: the curves of the file's Millard2012EquilibriumMuscles ----
+    curves = {kim: millard_curve_properties(next(e for e in model.root.iter("Millard2012EquilibriumMuscle")
+                                                 if e.get("name") == name)) for kim, name in MUSCLES.items()}
+    for key in ("minimum_activation", "active_minimum_value"):
+        values = {c[key] for c in curves.values()}
+        if len(values) != 1:
+            raise ValueError(f"{key} differs between the muscles: {values}")
+    if any(c["tendon"] for c in curves.values()):
+        raise ValueError("a TendonForceLengthCurve property is set; knee3d's linear tendon uses the default")
+    first = next(iter(curves.values()))
     lines += [
-        "# Curve constants of knee3d's isometric Hill model (docs/muscles.md). NOT from lenhart2015.osim",
-        "# (which uses Millard 2012 curves): Thelen (2003, J Biomech Eng 125:70) young-adult values, which",
-        "# are also the defaults of OpenSim's Thelen2003Muscle (opensim-core Thelen2003Muscle.cpp;",
-        "# /work/shared/data/muscles.json hill_model_constants.opensim_Thelen2003Muscle_constructor_defaults).",
-        "# Tendon: linear, strain 0.033 at max isometric force (FmaxTendonStrain; Zajac 1989 range 0.02-0.05).",
+        "# Curve constants of knee3d's isometric Hill model (docs/muscles.md): the normalized curves of",
+        "# the file's Millard2012EquilibriumMuscle (Millard et al. 2013, J Biomech Eng 135:021005), as",
+        "# OpenSim 4.x builds them. Every muscle of lenhart2015.osim sets ActiveForceLengthCurve",
+        "# minimum_value = 0 and minimum_activation = 0.01; the other ActiveForceLengthCurve properties are",
+        "# OpenSim's defaults (opensim-core ActiveForceLengthCurve.cpp). FiberForceLengthCurve:",
+        "# strain_at_one_norm_force is OpenSim's default 0.7 unless a muscle sets it (below, per muscle).",
+        "# Tendon: knee3d's tendon is linear (DESIGN: linear elastic tendon), through the point of the",
+        "# file's (default) TendonForceLengthCurve at one normalized force: strain 0.049.",
         "[hill]",
-        "active_force_length_width = 0.45        # KshapeActive gamma: f_L = exp(-(l-1)^2/gamma)",
-        "passive_force_shape = 5.0               # KshapePassive k_PE",
-        "passive_strain_at_one_norm_force = 0.6  # FmaxMuscleStrain eps0_M",
-        "tendon_strain_at_one_norm_force = 0.033 # FmaxTendonStrain eps0_T: f_T = (l_T/l_Ts - 1)/eps0_T",
+        'curves = "millard2012"',
+        f"minimum_activation = {first['minimum_activation']!r}  # lenhart2015.osim, every muscle",
+        f"active_min_norm_fiber_length = {MILLARD_DEFAULTS['min_norm_active_fiber_length']!r}",
+        f"active_transition_norm_fiber_length = {MILLARD_DEFAULTS['transition_norm_fiber_length']!r}",
+        f"active_max_norm_fiber_length = {MILLARD_DEFAULTS['max_norm_active_fiber_length']!r}",
+        f"active_shallow_ascending_slope = {MILLARD_DEFAULTS['shallow_ascending_slope']!r}",
+        f"active_minimum_value = {first['active_minimum_value']!r}  # lenhart2015.osim, every muscle (default 0.1)",
+        f"passive_strain_at_one_norm_force = {MILLARD_DEFAULTS['fiber_strain_at_one_norm_force']!r}"
+        "  # OpenSim default (FiberForceLengthCurve)",
+        f"tendon_strain_at_one_norm_force = {MILLARD_DEFAULTS['tendon_strain_at_one_norm_force']!r}"
+        "  # OpenSim default (TendonForceLengthCurve)",
         "",
     ]
 
@@ -247,8 +290,11 @@ def main(argv=None):
                   f"max_isometric_force = {float(el.find('max_isometric_force').text)!r}  # N",
                   f"optimal_fiber_length = {float(el.find('optimal_fiber_length').text)!r}  # m",
                   f"tendon_slack_length = {float(el.find('tendon_slack_length').text)!r}  # m",
-                  f"pennation_angle_at_optimal_deg = {float(np.rad2deg(pen))!r}  # file value {pen!r} rad",
-                  "points = ["]
+                  f"pennation_angle_at_optimal_deg = {float(np.rad2deg(pen))!r}  # file value {pen!r} rad"]
+        if curves[kim]["passive_strain"] is not None:
+            lines.append(f"passive_strain_at_one_norm_force = {curves[kim]['passive_strain']!r}"
+                         "  # FiberForceLengthCurve strain_at_one_norm_force")
+        lines += ["points = ["]
         for pname, src_body, kb, x in points:
             lines.append(f'  {{name = "{pname}", body = "{kb}", location = {fmt(x)}}},  # from {src_body}')
         lines += ["]"] + wrap_lines + [""]

@@ -5,6 +5,10 @@ Sources (Apache-2.0, keep the attribution): Lenhart et al. 2015 knee, OpenSim JA
 patella cartilage mesh, the PT / mPFL / lPFL strands of lenhart2015.osim as tabulated in the
 project's knee-parameters.json, and the facet plane fits of knee-parameters.md section 4.4.
 
+Groove: each portion (medial, lateral) is fitted to the CONVEX HULL of its articular samples (a flat
+facet can only touch the hull), with the fitted quartic constrained to be convex, principal curvature
+k1 >= K_MIN_PER_M, on a grid over its whole fitted domain (docs/patellofemoral.md, "Fit" and "Convexity").
+
 Usage:  python docs/scripts/fit_patellofemoral.py [--data DIR] [--out FILE]
 DIR defaults to the project's shared data folder (../shared/data beside the package checkout).
 """
@@ -13,10 +17,13 @@ from __future__ import annotations
 
 import argparse
 import json
+import time
 from pathlib import Path
 
 import numpy as np
 import trimesh
+from scipy.optimize import minimize
+from scipy.spatial import ConvexHull
 
 ROOT = Path(__file__).resolve().parents[2]
 DEFAULT_DATA = ROOT.parent / "shared" / "data"
@@ -36,6 +43,26 @@ Z_SCALE_M = 0.02
 EXPONENTS = [(i, d - i) for d in range(5) for i in range(d, -1, -1)]
 INTERFACET_DEG = 130.0  # Kim 1998
 SUPPORT_BINS = 16
+# convexity of the fitted quartic (docs/patellofemoral.md "Convexity"): k1 >= K_MIN_PER_M at the nodes of a grid of
+# CONVEX_GRID = (theta nodes over theta_range, z nodes between the support's z extent at each theta), i.e. over the
+# whole fitted domain of the file (support_* below, the medial rim band included). K_MIN = 5 1/m (radius 200 mm): the
+# hull's bridges are planes (k1 = 0) up to ~15 mm wide, so k_min costs a sagitta k L^2 / 8 <= 0.15 mm there (fit rms
+# 0.29-0.30 mm against the hull; 10 1/m gives 0.32-0.34 mm); it keeps the contact Newton matrix A = [n . x_uu]
+# positive definite (k2 / k1 <= 15 on the grid) and bounds the contact point's motion at 1 / k_min = 0.2 m per radian of
+# facet rotation. The shipped surfaces also satisfy k1 >= K_MIN on the grid refined 2x between these nodes (tested).
+K_MIN_PER_M = 5.0
+K_MIN_MARGIN_PER_M = 0.01  # the fit enforces K_MIN + this, so that the shipped nodes satisfy k1 >= K_MIN exactly
+CONVEX_GRID = (73, 25)
+# medial rim band: the medial portion ends at the groove floor (z = Z_SPLIT), where its hull has an edge (the floor
+# line). The medial wall and the hull's bridge over the floor are shallower (22-30 deg toward lateral) than the medial
+# facet (32.3 deg), so a medial facet with little lateral tilt rests on that edge. The quartic rounds it in a band of
+# RIM_BAND_M beyond the data (z_max .. z_max + band, in the support bins whose data reach the split), where its outward
+# normal must reach RIM_INCLINATION_DEG toward lateral: the untilted medial facet (32.3 deg) then finds a convex
+# contact in the fitted domain, with ~6 deg of margin (lateral tilt down to about -0.1 rad).
+RIM_BAND_M = 0.003
+RIM_INCLINATION_DEG = 38.0
+RIM_REACH_M = 0.0005  # a support bin has the floor edge if its data reach within this of Z_SPLIT
+COINCIDE_M = 5e-5  # hull and mesh "coincide" where the hull lies within this of the (offset) mesh sample
 
 
 def articular_samples(mesh_path: Path, thickness: float):
@@ -58,6 +85,71 @@ def design(theta, z, t0, z0):
     return np.stack([s**i * w**j for i, j in EXPONENTS], 1)
 
 
+def profile_design(theta, z, t0, z0):
+    """Design matrices of P4 and its (theta, z) derivatives (SI): {name: (n, 15)} for
+    P, P_t, P_z, P_tt, P_tz, P_zz, each linear in the coefficients (P_q = D_q c)."""
+    s, w = (theta - t0) / THETA_SCALE_RAD, (z - z0) / Z_SCALE_M
+
+    def mono(x, p, d):  # d-th derivative of x^p
+        if p < d:
+            return np.zeros_like(x)
+        return float(np.prod(np.arange(p - d + 1, p + 1))) * x ** (p - d)
+
+    def term(di, dj):
+        cols = [mono(s, i, di) * mono(w, j, dj) for i, j in EXPONENTS]
+        return np.stack(cols, 1) / (THETA_SCALE_RAD**di * Z_SCALE_M**dj)
+
+    return {"P": term(0, 0), "Pt": term(1, 0), "Pz": term(0, 1), "Ptt": term(2, 0), "Ptz": term(1, 1), "Pzz": term(0, 2)}
+
+
+def min_curvature(D, c):
+    """Smaller principal curvature k1 (1/m, convex > 0) of x(theta, z) = (x_c + P cos, y_c - P sin, z) at the rows of
+    ``D`` (profile_design), and dk1/dc (n, 15).
+
+    With e = (cos, -sin, 0), e' = de/dtheta: x_t = P_t e + P e', x_z = P_z e + e_z, the outward normal
+    m = P e - P_t e' - P P_z e_z, |m|^2 = P^2 + P_t^2 + P^2 P_z^2, the first fundamental form
+    I = [[P^2 + P_t^2, P_t P_z], [P_t P_z, 1 + P_z^2]] and the second (convex positive) II = B / |m| with
+    B = -m . x_uu = [[P^2 + 2 P_t^2 - P P_tt, P_t P_z - P P_tz], [., -P P_zz]]. k1 = least eigenvalue of
+    II v = k I v; for the I-normalized eigenvector v, dk1 = v^T (dII - k1 dI) v (the usual eigenvalue derivative)."""
+    P, Pt, Pz, Ptt, Ptz, Pzz = (D[q] @ c for q in ("P", "Pt", "Pz", "Ptt", "Ptz", "Pzz"))
+    zero = np.zeros_like(P)
+    m = np.sqrt(P**2 + Pt**2 + P**2 * Pz**2)
+    B = np.stack([np.stack([P**2 + 2 * Pt**2 - P * Ptt, Pt * Pz - P * Ptz], -1),
+                  np.stack([Pt * Pz - P * Ptz, -P * Pzz], -1)], -2)
+    I = np.stack([np.stack([P**2 + Pt**2, Pt * Pz], -1), np.stack([Pt * Pz, 1 + Pz**2], -1)], -2)
+    Linv = np.linalg.inv(np.linalg.cholesky(I))  # I = L L^T: II v = k I v  <=>  (L^-1 II L^-T) u = k u, v = L^-T u
+    k, U = np.linalg.eigh(Linv @ (B / m[:, None, None]) @ np.swapaxes(Linv, -1, -2))
+    v = (np.swapaxes(Linv, -1, -2) @ U[:, :, :1])[..., 0]
+    k1 = k[:, 0]
+
+    def vxv(x00, x01, x11):
+        return v[:, 0] ** 2 * x00 + 2 * v[:, 0] * v[:, 1] * x01 + v[:, 1] ** 2 * x11
+
+    vBv = vxv(B[:, 0, 0], B[:, 0, 1], B[:, 1, 1])
+    dB = {"P": (2 * P - Ptt, -Ptz, -Pzz), "Pt": (4 * Pt, Pz, zero), "Pz": (zero, Pt, zero),
+          "Ptt": (-P, zero, zero), "Ptz": (zero, -P, zero), "Pzz": (zero, zero, -P)}
+    dI = {"P": (2 * P, zero, zero), "Pt": (2 * Pt, Pz, zero), "Pz": (zero, Pt, 2 * Pz)}
+    dm = {"P": P * (1 + Pz**2) / m, "Pt": Pt / m, "Pz": P**2 * Pz / m}
+    grad = np.zeros_like(D["P"])
+    for q, d in dB.items():
+        dk = vxv(*d) / m
+        if q in dm:
+            dk -= vBv * dm[q] / m**2
+        if q in dI:
+            dk -= k1 * vxv(*dI[q])
+        grad += dk[:, None] * D[q]
+    return k1, grad
+
+
+def lateral_inclination(D, c):
+    """sin of the outward normal's inclination toward +z_F (lateral), m_z / |m| = -P P_z / |m|, and its dc."""
+    P, Pt, Pz = D["P"] @ c, D["Pt"] @ c, D["Pz"] @ c
+    m = np.sqrt(P**2 + Pt**2 + P**2 * Pz**2)
+    s = -P * Pz / m
+    d = {"P": -Pz / m - s * P * (1 + Pz**2) / m**2, "Pt": -s * Pt / m**2, "Pz": -P / m - s * P**2 * Pz / m**2}
+    return s, sum(d[q][:, None] * D[q] for q in d)
+
+
 def fit_portion(theta, z, rho, area, z0, t0):
     A = design(theta, z, t0, z0)
     sw = np.sqrt(area)
@@ -78,8 +170,21 @@ def select(points, normals, side):
     return keep & (z >= Z_SPLIT_M) & (z < Z_LIMITS_M[1])
 
 
+def support_bins(theta, z):
+    """z extent of the samples in SUPPORT_BINS theta bins (the (theta, z) rectangle's corners hold no data)."""
+    edges = np.linspace(theta.min(), theta.max(), SUPPORT_BINS + 1)
+    tb, zlo, zhi = [], [], []
+    for a0, a1 in zip(edges[:-1], edges[1:]):
+        b = (theta >= a0) & (theta <= a1)
+        tb.append(0.5 * (a0 + a1))
+        zlo.append(float(z[b].min()))
+        zhi.append(float(z[b].max()))
+    return np.array(tb), np.array(zlo), np.array(zhi)
+
+
 def fit_grooves(points, normals, area, axis):
-    """Fit both portions about ``axis``; None if the kept faces are not a graph about it."""
+    """Fit both portions to the raw samples about ``axis`` (unconstrained least squares: the axis search and
+    the reference errors); None if the kept faces are not a graph about it."""
     theta, z, rho, radial = polar(points, normals, axis)
     out = {}
     for side in ("medial", "lateral"):
@@ -89,23 +194,13 @@ def fit_grooves(points, normals, area, axis):
         t0 = float(0.5 * (theta[k].min() + theta[k].max()))
         z0 = float(np.mean(z[k]))
         c, rms, res = fit_portion(theta[k], z[k], rho[k], area[k], z0, t0)
-        # support: z extent of the data in theta bins (the rectangle's corners hold no data)
-        edges = np.linspace(theta[k].min(), theta[k].max(), SUPPORT_BINS + 1)
-        tb, zlo, zhi = [], [], []
-        for a0, a1 in zip(edges[:-1], edges[1:]):
-            b = k & (theta >= a0) & (theta <= a1)
-            tb.append(0.5 * (a0 + a1))
-            zlo.append(float(z[b].min()))
-            zhi.append(float(z[b].max()))
-        out[side] = dict(coefficients=c, rms=rms, support=(tb, zlo, zhi), max_abs=float(np.abs(res).max()),
-                         p95=float(np.percentile(np.abs(res), 95)), n=int(k.sum()),
-                         theta_range=(float(theta[k].min()), float(theta[k].max())),
-                         z_range=(float(z[k].min()), float(z[k].max())), theta_center=t0, z_center=z0)
+        out[side] = dict(coefficients=c, rms=rms, max_abs=float(np.abs(res).max()),
+                         p95=float(np.percentile(np.abs(res), 95)), n=int(k.sum()), theta_center=t0, z_center=z0)
     return out
 
 
 def choose_axis(points, normals, area):
-    """Axis (x_c, y_c) on a 2 mm grid minimizing the summed area-weighted rms of both portions."""
+    """Axis (x_c, y_c) on a 2 mm grid minimizing the summed area-weighted rms of both portions (raw samples)."""
     best = None
     for xc in np.arange(-0.010, 0.0301, 0.002):
         for yc in np.arange(-0.012, 0.0161, 0.002):
@@ -116,6 +211,112 @@ def choose_axis(points, normals, area):
             if best is None or score < best[0]:
                 best = (score, np.array([xc, yc]), f)
     return best[1], best[2]
+
+
+def hull_radius(points, axis, theta, z):
+    """rho of the outer surface of the convex hull of ``points`` along the rays (theta, z) from the axis.
+
+    Hull (qhull): facets a . x + b <= 0 inside. The ray x(t) = (x_c, y_c, z) + t e(theta) leaves the hull at
+    t = min over facets with a . e > 0 of -(a . x(0) + b) / (a . e): the largest radius inside the hull, i.e. the
+    side seen from the patella (the facets facing the axis only bound the ray from below)."""
+    eq = ConvexHull(points).equations
+    e = np.stack([np.cos(theta), -np.sin(theta), np.zeros_like(theta)], 1)
+    origin = np.stack([np.full_like(theta, axis[0]), np.full_like(theta, axis[1]), z], 1)
+    out = np.empty_like(theta)
+    for lo in range(0, theta.size, 1000):  # chunks: (rays x facets) arrays
+        sl = slice(lo, lo + 1000)
+        ae = e[sl] @ eq[:, :3].T
+        ax0 = origin[sl] @ eq[:, :3].T + eq[:, 3]
+        out[sl] = np.where(ae > 0, -ax0 / np.where(ae > 0, ae, 1.0), np.inf).min(1)
+    return out
+
+
+def convex_grid(theta_range, support):
+    """(theta, z) nodes of the convexity constraint: CONVEX_GRID[0] angles over theta_range, at each CONVEX_GRID[1]
+    heights between the support's z extent there (linear between bin centres, as PolarQuarticSurface.contains)."""
+    n = CONVEX_GRID
+    tg = np.linspace(theta_range[0], theta_range[1], n[0])
+    lo = np.interp(tg, support[0], support[1])
+    hi = np.interp(tg, support[0], support[2])
+    f = np.linspace(0.0, 1.0, n[1])
+    return np.repeat(tg, n[1]), (lo[:, None] + f[None, :] * (hi - lo)[:, None]).ravel()
+
+
+def fit_convex_portion(theta, z, rho_hull, area, t0, z0, grid, rim_nodes, c_start):
+    """Area-weighted least squares of rho to the hull radius subject to k1 >= K_MIN (+ margin) at ``grid`` and the
+    rim inclination at ``rim_nodes`` (SLSQP; mm units for the conditioning)."""
+    A = design(theta, z, t0, z0) * np.sqrt(area / area.sum())[:, None]
+    b = rho_hull * np.sqrt(area / area.sum()) * 1e3
+    H, g = A.T @ A, A.T @ b
+    Dg = profile_design(*grid, t0, z0)
+    Dr = profile_design(*rim_nodes, t0, z0) if rim_nodes[0].size else None
+    s_rim = np.sin(np.radians(RIM_INCLINATION_DEG))
+
+    def constraints(x):
+        k1, dk = min_curvature(Dg, x * 1e-3)
+        val, jac = [k1 - (K_MIN_PER_M + K_MIN_MARGIN_PER_M)], [dk * 1e-3]
+        if Dr is not None:  # scaled x100: comparable to the curvature rows (1/m)
+            s, ds = lateral_inclination(Dr, x * 1e-3)
+            val.append(100.0 * (s - s_rim))
+            jac.append(100.0 * ds * 1e-3)
+        return np.concatenate(val), np.vstack(jac)
+
+    sol = minimize(lambda x: x @ H @ x - 2 * g @ x, c_start * 1e3, jac=lambda x: 2 * (H @ x - g), method="SLSQP",
+                   constraints=[{"type": "ineq", "fun": lambda x: constraints(x)[0], "jac": lambda x: constraints(x)[1]}],
+                   options={"maxiter": 500, "ftol": 1e-12})
+    c = sol.x * 1e-3
+    k1 = min_curvature(Dg, c)[0]
+    if not sol.success or k1.min() < K_MIN_PER_M:
+        raise RuntimeError(f"convex fit failed: {sol.message}; least k1 on the grid {k1.min():.3f} 1/m")
+    rim = lateral_inclination(Dr, c)[0] if Dr is not None else np.zeros(0)
+    if rim.size and rim.min() < s_rim - 1e-9:
+        raise RuntimeError(f"convex fit: rim inclination {np.degrees(np.arcsin(rim.min())):.2f} deg")
+    return c, sol, k1
+
+
+def fit_convex_grooves(points, normals, area, axis):
+    """Both portions fitted to their convex hull (see module doc), with the support and fit reports."""
+    theta, z, rho, _ = polar(points, normals, axis)
+    out = {}
+    for side in ("medial", "lateral"):
+        t_start = time.perf_counter()
+        k = select(points, normals, side)
+        th, zz, r, ar = theta[k], z[k], rho[k], area[k]
+        rh = hull_radius(points[k], axis, th, zz)
+        assert np.all(rh >= r - 1e-9), "every sample lies inside its hull"
+        t0, z0 = float(0.5 * (th.min() + th.max())), float(np.mean(zz))
+        tb, zlo, zhi = support_bins(th, zz)
+        # medial: the rim band beyond the floor edge (bins whose data reach the split); the lateral portion's
+        # edge at the split faces medially-up, away from the lateral facet, and needs none
+        rim = (zhi > Z_SPLIT_M - RIM_REACH_M) if side == "medial" else np.zeros(SUPPORT_BINS, bool)
+        zhi_b = zhi + RIM_BAND_M * rim
+        theta_range = (float(th.min()), float(th.max()))
+        grid = convex_grid(theta_range, (tb, zlo, zhi_b))
+        tr = np.linspace(*theta_range, CONVEX_GRID[0])
+        tr = tr[np.interp(tr, tb, rim.astype(float)) > 1.0 - 1e-12]  # wholly inside rim bins
+        rim_nodes = (tr, np.interp(tr, tb, zhi_b))
+        c_hull_ls, *_ = np.linalg.lstsq(design(th, zz, t0, z0) * np.sqrt(ar)[:, None], rh * np.sqrt(ar), rcond=None)
+        c, sol, k1 = fit_convex_portion(th, zz, rh, ar, t0, z0, grid, rim_nodes, c_hull_ls)
+        fitted = design(th, zz, t0, z0) @ c
+        e_hull, e_raw = fitted - rh, fitted - r
+        same = rh - r < COINCIDE_M
+        k1_ls = min_curvature(profile_design(*grid, t0, z0), c_hull_ls)[0]
+
+        def rms(e, w):
+            return float(np.sqrt(np.sum(w * e**2) / w.sum()))
+
+        out[side] = dict(
+            coefficients=c, support=(tb, zlo, zhi_b), rim_bins=rim, n=int(k.sum()), theta_range=theta_range,
+            z_range=(float(zz.min()), float(zhi_b.max())), theta_center=t0, z_center=z0,
+            rms=rms(e_hull, ar), max_abs=float(np.abs(e_hull).max()), p95=float(np.percentile(np.abs(e_hull), 95)),
+            above=float(e_hull.max()), below=float(-e_hull.min()),
+            rms_raw=rms(e_raw[same], ar[same]), max_raw=float(np.abs(e_raw[same]).max()),
+            coincide=float(ar[same].sum() / ar.sum()),
+            hull_gap_max=float((rh - r).max()), hull_gap_mean=float(np.sum(ar * (rh - r)) / ar.sum()),
+            rms_hull_ls=rms(design(th, zz, t0, z0) @ c_hull_ls - rh, ar), k1_ls_min=float(k1_ls.min()),
+            k1_min=float(k1.min()), iterations=int(sol.nit), seconds=time.perf_counter() - t_start,
+            rim_theta=(float(tr.min()), float(tr.max())) if tr.size else None)
+    return out
 
 
 def open_facets(data):
@@ -203,15 +404,22 @@ def write_toml(path, axis, grooves, facets, lig, stabs):
     a("")
     a("[groove]")
     a(f"femoral_cartilage_thickness_m = {CARTILAGE_M!r}  # Lenhart 2015 nominal 3 mm; bone faces offset by it before the fit")
-    a(f"axis_point_m = {fmt(axis)}  # (x_c, y_c) of the polar axis (parallel to z_F); grid search minimizing the fit rms")
+    a(f"axis_point_m = {fmt(axis)}  # (x_c, y_c) of the polar axis (parallel to z_F); grid search minimizing the rms of unconstrained fits to the raw samples")
+    a(f"# each portion: rho = P4 fitted to the CONVEX HULL of its samples (a flat facet touches only the hull), area weighted")
+    a(f"# least squares (SLSQP) with k1 >= {K_MIN_PER_M} 1/m at the nodes of a {CONVEX_GRID[0]} x {CONVEX_GRID[1]} grid over "
+      f"theta_range x support_z_min..max (docs/patellofemoral.md)")
     for side in ("medial", "lateral"):
         g = grooves[side]
         a("")
         a(f"[groove.{side}]  # rho = sum c_ij s^i w^j, s = (theta - theta_center)/theta_scale, w = (z - z_center)/z_scale;")
-        a("# theta = atan2(-(y - y_c), x - x_c) (0 anterior, + distal); fitted to the offset femur subchondral bone, faces with")
+        a("# theta = atan2(-(y - y_c), x - x_c) (0 anterior, + distal); samples: the offset femur subchondral bone, faces with")
         a(f"# outward normal within {np.degrees(np.arccos(MIN_RADIAL_NORMAL)):.0f} deg of radial, angle about z_F {REGION_DEG} deg, "
           f"{'z < ' if side == 'medial' else 'z >= '}{Z_SPLIT_M * 1e3:.0f} mm, z in {tuple(float(1e3 * v) for v in Z_LIMITS_M)} mm; "
-          f"{g['n']} faces, area weighted least squares")
+          f"{g['n']} faces; fitted to their convex hull's outer radius at the samples' (theta, z)")
+        if g["rim_bins"].any():
+            a(f"# floor edge rounded: support_z_max_m includes a {RIM_BAND_M * 1e3:.0f} mm band beyond the data in the "
+              f"{int(g['rim_bins'].sum())} bins reaching the split, where the outward normal reaches {RIM_INCLINATION_DEG:.0f} deg "
+              f"toward lateral (theta {np.degrees(g['rim_theta'][0]):.0f}..{np.degrees(g['rim_theta'][1]):.0f} deg)")
         a(f"theta_center_rad = {g['theta_center']!r}")
         a(f"theta_scale_rad = {float(THETA_SCALE_RAD)!r}")
         a(f"z_center_m = {g['z_center']!r}")
@@ -220,12 +428,14 @@ def write_toml(path, axis, grooves, facets, lig, stabs):
         a(f"coefficients_m = {fmt(g['coefficients'])}")
         a(f"theta_range_rad = {fmt(g['theta_range'])}  # fitted data: {np.degrees(g['theta_range'][0]):.1f} .. "
           f"{np.degrees(g['theta_range'][1]):.1f} deg")
-        a(f"z_range_m = {fmt(g['z_range'])}  # fitted data")
+        a(f"z_range_m = {fmt(g['z_range'])}  # fitted domain (data{', rim band' if g['rim_bins'].any() else ''})")
         a(f"support_theta_rad = {fmt(g['support'][0])}  # centres of {SUPPORT_BINS} theta bins of the data")
         a(f"support_z_min_m = {fmt(g['support'][1])}  # z extent of the data per bin")
-        a(f"support_z_max_m = {fmt(g['support'][2])}")
-        a(f"rms_m = {g['rms']!r}  # fit report (radial residual); 95th percentile {g['p95'] * 1e3:.2f} mm")
-        a(f"max_abs_error_m = {g['max_abs']!r}  # fit report")
+        a(f"support_z_max_m = {fmt(g['support'][2])}" + ("  # (+ the rim band)" if g["rim_bins"].any() else ""))
+        a(f"rms_m = {g['rms']!r}  # fit report: radial residual against the hull; 95th percentile {g['p95'] * 1e3:.2f} mm, "
+          f"{g['above'] * 1e3:.2f} mm above / {g['below'] * 1e3:.2f} mm below it at most")
+        a(f"max_abs_error_m = {g['max_abs']!r}  # fit report (hull); against the mesh where hull and mesh coincide "
+          f"({100 * g['coincide']:.0f} % of the area): rms {g['rms_raw'] * 1e3:.2f} mm, max {g['max_raw'] * 1e3:.2f} mm")
     a("")
     a("[facets]")
     a(f"interfacet_angle_deg = {float(facets['angle'])!r}  # Kim 1998: 130 deg; fitted planes make {facets['old_angle']:.2f} deg")
@@ -261,22 +471,34 @@ def main(argv=None):
     ap.add_argument("--data", type=Path, default=DEFAULT_DATA)
     ap.add_argument("--out", type=Path, default=DEFAULT_OUT)
     args = ap.parse_args(argv)
+    t_start = time.perf_counter()
     pts, nrm, area = articular_samples(args.data / "meshes" / "lenhart2015-R-femur-subchondral-bone.stl", CARTILAGE_M)
-    axis, grooves = choose_axis(pts, nrm, area)
+    axis, raw = choose_axis(pts, nrm, area)
+    t_axis = time.perf_counter() - t_start
+    grooves = fit_convex_grooves(pts, nrm, area, axis)
     facets = open_facets(args.data)
     lig, stabs = ligament_and_stabilizers(args.data)
     write_toml(args.out, axis, grooves, facets, lig, stabs)
-    print(f"axis (x_c, y_c) = {np.round(axis * 1e3, 1)} mm")
+    print(f"axis (x_c, y_c) = {np.round(axis * 1e3, 1)} mm (raw-sample search, {t_axis:.1f} s)")
     for side, g in grooves.items():
-        print(f"{side}: rms {g['rms'] * 1e3:.2f} mm, p95 {g['p95'] * 1e3:.2f} mm, max {g['max_abs'] * 1e3:.2f} mm, "
-              f"theta {np.degrees(g['theta_range'][0]):.1f}..{np.degrees(g['theta_range'][1]):.1f} deg, "
-              f"z {g['z_range'][0] * 1e3:.1f}..{g['z_range'][1] * 1e3:.1f} mm, {g['n']} faces")
+        r = raw[side]
+        print(f"{side}: {g['n']} faces, theta {np.degrees(g['theta_range'][0]):.1f}..{np.degrees(g['theta_range'][1]):.1f} deg, "
+              f"z {g['z_range'][0] * 1e3:.1f}..{g['z_range'][1] * 1e3:.1f} mm")
+        print(f"  hull above mesh: mean {g['hull_gap_mean'] * 1e3:.2f} mm, max {g['hull_gap_max'] * 1e3:.2f} mm; "
+              f"coincide (< {COINCIDE_M * 1e3:.2f} mm) on {100 * g['coincide']:.0f} % of the area")
+        print(f"  raw least squares (reference): rms {r['rms'] * 1e3:.2f} mm, max {r['max_abs'] * 1e3:.2f} mm")
+        print(f"  hull least squares, unconstrained: rms {g['rms_hull_ls'] * 1e3:.2f} mm, least k1 on the grid "
+              f"{g['k1_ls_min']:.1f} 1/m")
+        print(f"  convex fit ({g['iterations']} SLSQP iterations, {g['seconds']:.1f} s): vs hull rms {g['rms'] * 1e3:.2f} mm, "
+              f"p95 {g['p95'] * 1e3:.2f} mm, max {g['max_abs'] * 1e3:.2f} mm ({g['above'] * 1e3:.2f} above, "
+              f"{g['below'] * 1e3:.2f} below); vs mesh where they coincide rms {g['rms_raw'] * 1e3:.2f} mm, "
+              f"max {g['max_raw'] * 1e3:.2f} mm; least k1 on the grid {g['k1_min']:.3f} 1/m")
     print(f"facets: {facets['old_angle']:.2f} -> {facets['angle']:.2f} deg; areas (mm^2) "
           f"{ {k: round(v * 1e6) for k, v in facets['areas'].items()} }")
     print(f"PT: slack mean {lig['slack'] * 1e3:.2f} mm, zero-pose length {lig['length0'] * 1e3:.2f} mm")
     for k, s in stabs.items():
         print(f"{k}: k {s['k']:.0f} N, eps_ref {s['eps']:.4f} (file {s['eps_file']:.4f}), L_ref {s['length'] * 1e3:.2f} mm")
-    print(f"wrote {args.out}")
+    print(f"wrote {args.out} ({time.perf_counter() - t_start:.1f} s)")
 
 
 if __name__ == "__main__":

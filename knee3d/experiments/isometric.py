@@ -36,7 +36,7 @@ class IsometricSweep:
     knee: IsometricKnee | None = field(default=None, repr=False)
 
 
-SEAT_TILT_RAD = 0.1  # lateral patellar tilt: the medial facet needs ~5-7 deg to meet the groove
+SEAT_TILT_RAD = 0.1  # lateral patellar tilt of the seated start (any of about -0.1..0.12 rad seats, docs/patellofemoral.md)
 
 
 def _start(knee: IsometricKnee, task: IsometricTask, flexion_rad: float) -> np.ndarray:
@@ -104,23 +104,26 @@ def antagonist_homotopy(knee: IsometricKnee, task: IsometricTask, flexion_rad: f
     """Solve with the antagonists at a small activation eps, then follow eps down to the task's
     co-contraction (each solve warm-started from the last) and solve there. Only the final
     equilibrium, at the task's own activation, is returned (None if any step fails): the
-    intermediate states only start the next solve. Helps where passive antagonists are near slack
+    intermediate states only start the next solve (eps stays above the muscles' activation lower
+    bound, the final solve is at max(co-contraction, that bound)). Helps where passive antagonists are near slack
     and the patella, held by a few newtons, is nearly singular."""
-    if task.cocontraction >= ANTAGONIST_HOMOTOPY[-1]:
+    target = max(task.cocontraction, knee.muscle_set.hill.minimum_activation)
+    steps = [eps for eps in ANTAGONIST_HOMOTOPY if eps > target]
+    if not steps:
         return None
-    first = _activation_continuation(knee, IsometricTask(task.name, ANTAGONIST_HOMOTOPY[0]), flexion_rad, options)
+    first = _activation_continuation(knee, IsometricTask(task.name, steps[0]), flexion_rad, options)
     if not first.converged:
         return None
     act = first.state.activation
     antagonists = act < 1.0
     z = first.z
-    for eps in ANTAGONIST_HOMOTOPY[1:] + (task.cocontraction,):
-        t = task if eps == task.cocontraction else IsometricTask(task.name, eps)
+    for eps in steps[1:] + [target]:
+        t = task if eps == target else IsometricTask(task.name, eps)
         res = solve_isometric(knee, t, flexion_rad, z, activation=np.where(antagonists, eps, act), options=options)
         if not res.converged:
             return None
         z = res.z
-    res.message = f"{res.message} (reached by antagonist homotopy from activation {ANTAGONIST_HOMOTOPY[0]})"
+    res.message = f"{res.message} (reached by antagonist homotopy from activation {steps[0]})"
     return res
 
 

@@ -5,7 +5,7 @@ Targets: the packaged ``isometric-torque-targets.csv`` (Anderson, Madigan & Nuss
 young men, evaluated at 68 kg and 1.77 m), extension and flexion, 0-90 deg. Residuals are
 (model - mean) / SD at the sweep angles. Fitted: one scale of max isometric force for the
 extensors and one for the flexors (``FORCE_GROUPS``), and one scale of tendon slack length per
-group (``SLACK_GROUPS``: vasti, rectus femoris, hamstrings, gastrocnemii, the others), with a weak
+group (``SLACK_GROUPS``: each vastus, rectus femoris, hamstrings, gastrocnemii, the others), with a weak
 prior keeping each slack-length scale near 1 (a change of ``slack_prior_sd`` costs as much as
 one SD at one angle). Only the human torque data are fitted: ligament, contact and muscle force
 patterns are predictions.
@@ -37,7 +37,10 @@ from .isometric import _failed, isometric_sweep
 
 FORCE_GROUPS = {"extensors": EXTENSORS,
                 "flexors": ("BFSH", "BFLH", "TEN", "MEM", "GASLAT", "GASMED", "GRA", "SAR", "TFL")}
-SLACK_GROUPS = {"vasti": ("VMED", "VINT", "VLAT"), "rectus_femoris": ("RF",),
+# one slack-length scale per vastus: their Lenhart slack lengths are per muscle, and a scale for the
+# three together cannot give the gradual rise of the extension torque (docs/isometric.md)
+SLACK_GROUPS = {"vastus_medialis": ("VMED",), "vastus_intermedius": ("VINT",), "vastus_lateralis": ("VLAT",),
+                "rectus_femoris": ("RF",),
                 "hamstrings": ("BFSH", "BFLH", "TEN", "MEM"), "gastrocnemii": ("GASLAT", "GASMED"),
                 "others": ("GRA", "SAR", "TFL")}
 PARAMETER_NAMES = ([f"max_isometric_force_scale_{g}" for g in FORCE_GROUPS]
@@ -205,19 +208,23 @@ def model_torques(params, muscle_set, pf_geometry, angles, options=SolverOptions
 # Coarse start (stage 1): the scales that move the curves most, on a grid; the best fully converged
 # point starts the Levenberg-Marquardt fit. Local steps from the Lenhart values alone run into angles
 # where the flexion task does not converge (passive quadriceps near slack in deep flexion).
+# A key may name several scales, which the grid sets together (the three vasti).
+VASTI_SLACK = ("tendon_slack_length_scale_vastus_medialis", "tendon_slack_length_scale_vastus_intermedius",
+               "tendon_slack_length_scale_vastus_lateralis")
 START_GRID = {"max_isometric_force_scale_extensors": (1.0, 1.3, 1.6, 1.9),
               "max_isometric_force_scale_flexors": (0.6, 0.8, 1.0),
-              "tendon_slack_length_scale_vasti": (1.0, 1.1, 1.2, 1.3)}
+              VASTI_SLACK: (1.0, 1.1, 1.2, 1.3)}
 
 
 def coarse_start(model: "TorqueModel", cost, grid=START_GRID, progress: Callable | None = None):
     """(x, cost) of the best grid point of ``grid`` (other scales 1) at which every angle converges."""
     import itertools
-    idx = [PARAMETER_NAMES.index(n) for n in grid]
+    idx = [[PARAMETER_NAMES.index(n) for n in ((key,) if isinstance(key, str) else key)] for key in grid]
     best = (None, np.inf, None)
     for n, values in enumerate(itertools.product(*grid.values())):
         x = np.ones(len(PARAMETER_NAMES))
-        x[idx] = values
+        for i, v in zip(idx, values):
+            x[i] = v
         tq, trial = model.solve(x)
         c = cost(x, tq)
         if progress:
@@ -229,7 +236,7 @@ def coarse_start(model: "TorqueModel", cost, grid=START_GRID, progress: Callable
 
 def calibrate_muscles(params, muscle_set, pf_geometry, targets, angles=np.arange(0, 91, 10.0),
                       slack_prior_sd=0.2, max_evaluations=60, progress: Callable | None = None,
-                      x0=None, max_step=0.1, start_grid=START_GRID) -> MuscleCalibrationResult:
+                      x0=None, max_step=0.1, start_grid=START_GRID, free=None) -> MuscleCalibrationResult:
     """Fit the scales (PARAMETER_NAMES) to the torque ``targets`` (load_torque_targets) at ``angles``.
 
     Start: ``x0`` if given, else the best point of ``start_grid`` (:func:`coarse_start`; ``None``:
@@ -237,9 +244,15 @@ def calibrate_muscles(params, muscle_set, pf_geometry, targets, angles=np.arange
     trust region, halved on rejection) and projected on the bounds LOWER/UPPER. A trial whose warm
     start fails at some angle is rejected like one that raises the cost. Stops when a step changes
     no scale by more than 1e-5 or the cost by less than 1e-8 relative, or after ``max_evaluations``.
+    ``free``: the names (PARAMETER_NAMES) of the scales to fit, the others held at their start
+    (default: all).
     """
     angles = np.asarray(angles, float)
     x = np.ones(len(PARAMETER_NAMES)) if x0 is None else np.clip(np.asarray(x0, float), LOWER, UPPER)
+    unknown = sorted(set(free or ()) - set(PARAMETER_NAMES))
+    if unknown:
+        raise Knee3dError(f"unknown calibration scale(s) {unknown}; valid: {', '.join(PARAMETER_NAMES)}")
+    fit = np.array([free is None or n in free for n in PARAMETER_NAMES])
     mean = {t: np.interp(angles, targets[t]["flexion_deg"], targets[t]["mean"]) for t in TASKS}
     sd = {t: np.interp(angles, targets[t]["flexion_deg"], targets[t]["sd"]) for t in TASKS}
     model = TorqueModel(params, muscle_set, pf_geometry, angles)
@@ -279,9 +292,11 @@ def calibrate_muscles(params, muscle_set, pf_geometry, targets, angles=np.arange
     mu, step_cap = 1e-3, max_step
     evaluations, message, ok = 1, f"stopped after {max_evaluations} evaluations", False
     while evaluations < max_evaluations:
-        A = J.T @ J
-        g = J.T @ r
-        dx = np.linalg.solve(A + mu * np.diag(np.diag(A) + 1e-12), -g)
+        Jf = J[:, fit]
+        A = Jf.T @ Jf
+        g = Jf.T @ r
+        dx = np.zeros(len(x))
+        dx[fit] = np.linalg.solve(A + mu * np.diag(np.diag(A) + 1e-12), -g)
         dx *= min(1.0, step_cap / max(np.abs(dx).max(), 1e-300))
         x_new = np.clip(x + dx, LOWER, UPPER)
         tq_new, trial = model.solve(x_new)

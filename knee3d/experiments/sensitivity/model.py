@@ -149,9 +149,9 @@ def _muscle_with(ms: MuscleSet, path: str, value) -> MuscleSet:
     if not math.isfinite(v):
         raise ParameterError(f"{path}: must be finite, got {value}")
     if name == "hill":
-        if v <= 0:
-            raise ParameterError(f"{path}: must be positive, got {v}")
-        return dataclasses.replace(ms, hill=dataclasses.replace(ms.hill, **{fld: v}))
+        if fld == "curves":
+            raise ParameterError(f"{path}: the curve family is not a number")
+        return dataclasses.replace(ms, hill=dataclasses.replace(ms.hill, **{fld: v}))  # validated by HillConstants
     if fld.endswith("_deg"):
         fld, v = fld[:-4], math.radians(v)
     return ms.replace_muscle(name, **{fld: v})
