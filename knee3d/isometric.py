@@ -28,6 +28,7 @@ flexion axis corrected by the moment of the limb's weight at the same pose.
 from __future__ import annotations
 
 import copy
+import dataclasses
 from dataclasses import dataclass, field
 
 import numba
@@ -153,6 +154,10 @@ class IsometricKnee:
         self._f_grav = params.shank.mass_kg * self.gravity
         self._ext = np.array([n in EXTENSORS for n in self.muscle_names])
         self._flex = np.array([n in FLEXORS for n in self.muscle_names])
+        # the muscles of neither group (TFL) on their own, for a role that depends on the angle only
+        self._neither = ~(self._ext | self._flex)
+        self._neither_paths = MusclePaths(dataclasses.replace(
+            muscle_set, muscles=tuple(m for m, o in zip(muscle_set.muscles, self._neither) if o)))
         self.scale = np.ones(N_UNKNOWNS)
         self.scale[3:6] = 1 / 0.05  # tibial moments -> N
         self.scale[9:12] = 1 / 0.02  # patellar moments -> N
@@ -192,6 +197,19 @@ class IsometricKnee:
         ago = ago | (other & (np.sign(moment_arms_flexion) == direction))
         # the muscle model's activation lower bound (lenhart2015.osim: 0.01) holds for passive muscles too
         return np.maximum(np.where(ago, 1.0, task.cocontraction), self.muscle_set.hill.minimum_activation)
+
+    def task_activation(self, task: IsometricTask, flexion_rad: float) -> np.ndarray:
+        """:meth:`activation` with the moment arms of the muscles of neither group (TFL) taken at the
+        reference pose of the angle (tibia in pure flexion, every other coordinate 0), so that the
+        activation is a function of the task and the angle only, not of a sweep's path (TFL's
+        flexion moment arm changes sign near 40 deg)."""
+        q = np.zeros(NQ)
+        q[FLEXION] = flexion_rad
+        ma = np.zeros(len(self.muscle_names))
+        if self._neither.any():
+            ev = self._neither_paths.evaluate(self.kinematics.compute(q), second_order=False)
+            ma[self._neither] = -ev.jacobian[:, FLEXION]
+        return self.activation(task, ma)
 
     def q_from_z(self, z, flexion_rad) -> np.ndarray:
         q = np.zeros(NQ)
@@ -562,12 +580,7 @@ def solve_isometric(knee: IsometricKnee, task: IsometricTask, flexion_rad: float
     """
     z0 = np.asarray(z0, float)
     if activation is None:
-        q0 = knee.q_from_z(z0, flexion_rad)
-        try:
-            ma = -knee.paths.evaluate(knee.kinematics.compute(q0), second_order=False).jacobian[:, FLEXION]
-        except MuscleSolveError as exc:
-            raise Knee3dError(f"cannot classify agonists at the start pose: {exc}") from exc
-        activation = knee.activation(task, ma)
+        activation = knee.task_activation(task, flexion_rad)
     unloaded = False
     # only quadriceps that are not agonists can be slack (passive: at most the activation lower bound)
     passive_quads = bool(np.all(activation[knee._ext] <= knee.muscle_set.hill.minimum_activation))

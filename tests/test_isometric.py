@@ -4,7 +4,7 @@ maximum extension with its patellar equilibrium and contact complementarity."""
 import numpy as np
 import pytest
 
-from knee3d.experiments.isometric import _activation, _force_guess, _start, solve_first_angle
+from knee3d.experiments.isometric import _force_guess, _start, solve_first_angle
 from knee3d.isometric import FLEXION, IsometricKnee, IsometricTask, N_UNKNOWNS
 from knee3d.muscle_parameters import load_muscle_set
 from knee3d.patellofemoral import load_patellofemoral
@@ -25,7 +25,7 @@ def test_jacobian_matches_finite_differences(iknee):
     task = IsometricTask("extension")
     phi = np.radians(45.0)
     z = _start(iknee, task, phi)
-    act = 0.2 * _activation(iknee, task, z, phi)
+    act = 0.2 * iknee.task_activation(task, phi)
     z = _force_guess(iknee, z, phi, act)
     _, J, _ = iknee.evaluate(z, phi, act)
     fd = central_difference(lambda y: iknee.evaluate(y, phi, act, derivatives=False)[0], z, 1e-7)
@@ -116,6 +116,26 @@ def test_sweep_converges_over_the_range(iknee, task):
             assert task == "flexion" and np.all(st.muscle_forces[:4] < 1e-6)
             assert np.all(st.stabilizers.tensions < 1e-6) and np.all(st.pf_force == 0)
             assert st.patellar_ligament_N == 0 and np.all(st.patellofemoral.gap >= -1e-9)
+
+
+@pytest.mark.parametrize("task", ["extension", "flexion"])
+def test_sweep_results_do_not_depend_on_the_path(iknee, task):
+    """The same angles reached from another start angle and with 5 deg instead of 10 deg steps give
+    the same equilibria to the solver's tolerance (the activation is a function of the angle only:
+    TFL's role is decided at the angle's reference pose, not at the previous solution)."""
+    from knee3d.experiments.isometric import isometric_sweep
+    angles = np.arange(0.0, 91.0, 10.0)
+    runs = [isometric_sweep(iknee, IsometricTask(task), angles),
+            isometric_sweep(iknee, IsometricTask(task), angles, start_deg=20.0),
+            isometric_sweep(iknee, IsometricTask(task), np.arange(0.0, 91.0, 5.0), start_deg=70.0)]
+    torques = [np.array([r.torque_Nm for r in run.results]) for run in runs]
+    torques[2] = torques[2][::2]
+    poses = [np.array([r.z[:11] for r in run.results]) for run in runs]
+    poses[2] = poses[2][::2]
+    assert all(r.converged for run in runs for r in run.results)
+    for t, z in zip(torques[1:], poses[1:]):
+        np.testing.assert_allclose(t, torques[0], rtol=1e-6)
+        np.testing.assert_allclose(z, poses[0], atol=1e-7)  # m and rad
 
 
 def test_sweep_command_writes_the_documented_columns(tmp_path):

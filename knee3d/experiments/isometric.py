@@ -57,10 +57,6 @@ def _start(knee: IsometricKnee, task: IsometricTask, flexion_rad: float) -> np.n
     return z
 
 
-def _activation(knee, task, z, flexion_rad):
-    q = knee.q_from_z(z, flexion_rad)
-    ma = -knee.paths.evaluate(knee.kinematics.compute(q), second_order=False).jacobian[:, FLEXION]
-    return knee.activation(task, ma)
 
 
 def _force_guess(knee, z, flexion_rad, activation):
@@ -130,7 +126,7 @@ def antagonist_homotopy(knee: IsometricKnee, task: IsometricTask, flexion_rad: f
 def _activation_continuation(knee, task, flexion_rad, options):
     try:
         z = _start(knee, task, flexion_rad)
-        act = _activation(knee, task, z, flexion_rad)
+        act = knee.task_activation(task, flexion_rad)
     except (ContactError, MuscleSolveError) as exc:
         return _failed(task, flexion_rad, np.full(15, np.nan), f"no start: {exc}")
     res = None
@@ -200,10 +196,7 @@ def _continue(knee, task, history, rad, options, max_halvings=3):
         if (step > 0 and a > target) or (step < 0 and a < target):
             a = target
         z0 = _predict(local, a)
-        try:
-            act = _activation(knee, task, local[-1][1], local[-1][0])  # agonists from the last solution
-        except (ContactError, MuscleSolveError) as exc:
-            return _failed(task, rad, z0, f"agonists not classified: {exc}")
+        act = knee.task_activation(task, a)
         res = solve_isometric(knee, task, a, z0, activation=act, options=options)
         if not res.converged:
             res = solve_isometric(knee, task, a, local[-1][1], activation=act, options=options)
