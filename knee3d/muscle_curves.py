@@ -42,7 +42,8 @@ e = 0.049, kIso = 1.375/e, fT = 2/3, curviness 0.5.
 
 Lenhart et al. (2015) (``lenhart2015.osim``): every muscle has minimum_value = 0; the Kim (1998)
 muscles RF, VMED, VINT, VLAT, GASLAT, GASMED have strain_at_one_norm_force = 2, the others the
-default 0.7; the tendon curve is the default (see :func:`lenhart2015_curves`).
+default 0.7; the tendon curve is the default. These properties are data: the muscle TOML files carry
+them (``[hill]`` and per-muscle ``passive_strain_at_one_norm_force``).
 
 :func:`bezier_value` is the numba scalar kernel (plain arrays and floats, callable from other
 njit code; ``BezierCurve.kernel_args`` gives its first eight arguments).
@@ -415,26 +416,3 @@ def tendon_force_length_curve(strain_at_one_norm_force: float = 0.049,
     joints = [(1.0, 0.0, 0.0), (x_ctrl, y_ctrl, s_mid), (x_toe, f_toe, k_iso)]
     return _curve(joints, _scale_curviness(cv), (0.0, f_toe, 0.0, k_iso), name)
 
-
-LENHART2015_STIFF_PASSIVE = ("RF", "VMED", "VINT", "VLAT", "GASLAT", "GASMED")
-"""Kim (1998) muscles whose FiberForceLengthCurve has strain_at_one_norm_force = 2 in lenhart2015.osim
-(recfem_r, vasmed_r, vasint_r, vaslat_r, gaslat_r, gasmed_r)."""
-LENHART2015_DEFAULT_PASSIVE = ("BFSH", "BFLH", "TEN", "MEM", "GRA", "SAR", "TFL")
-"""Kim (1998) muscles with the default FiberForceLengthCurve (strain_at_one_norm_force = 0.7)."""
-
-
-def lenhart2015_curves(muscle: str) -> tuple[BezierCurve, BezierCurve, BezierCurve]:
-    """(active, passive, tendon) curves of a Kim (1998) muscle (knee3d name) as in lenhart2015.osim:
-    ActiveForceLengthCurve minimum_value = 0, FiberForceLengthCurve strain_at_one_norm_force = 2
-    for :data:`LENHART2015_STIFF_PASSIVE`, 0.7 for :data:`LENHART2015_DEFAULT_PASSIVE`, default
-    TendonForceLengthCurve. An unknown name raises ParameterError."""
-    if muscle in LENHART2015_STIFF_PASSIVE:
-        strain = 2.0
-    elif muscle in LENHART2015_DEFAULT_PASSIVE:
-        strain = 0.7
-    else:
-        raise ParameterError(f"lenhart2015_curves: muscle must be one of "
-                             f"{LENHART2015_STIFF_PASSIVE + LENHART2015_DEFAULT_PASSIVE}, got {muscle!r}")
-    return (active_force_length_curve(minimum_value=0.0, name=f"{muscle}_ActiveForceLengthCurve"),
-            fiber_force_length_curve(strain_at_one_norm_force=strain, name=f"{muscle}_FiberForceLengthCurve"),
-            tendon_force_length_curve(name=f"{muscle}_TendonForceLengthCurve"))

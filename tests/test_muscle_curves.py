@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 
 from knee3d.errors import ParameterError
-from knee3d.muscle_curves import (LENHART2015_DEFAULT_PASSIVE, LENHART2015_STIFF_PASSIVE, BezierCurve,
+from knee3d.muscle_curves import (BezierCurve,
                                   active_force_length_curve, bezier_value, fiber_force_length_curve,
-                                  lenhart2015_curves, tendon_force_length_curve)
+                                  tendon_force_length_curve)
 
 DATA = Path(__file__).parent / "data" / "millard_curves_opensim.csv"
 
@@ -60,18 +60,28 @@ def test_matches_opensim(name, opensim_samples):
     assert np.all(np.abs(d2 - ref[:, 3]) <= CURVATURE_RTOL * (1 + np.abs(ref[:, 3])))
 
 
-def test_lenhart2015_curves_are_the_source_model_curves(opensim_samples):
-    """lenhart2015.osim: active minimum_value 0 for all; passive strain 2 for RF, vasti, gastrocs."""
-    assert set(LENHART2015_STIFF_PASSIVE) | set(LENHART2015_DEFAULT_PASSIVE) == {
-        "RF", "VMED", "VINT", "VLAT", "BFSH", "BFLH", "TEN", "MEM", "GASLAT", "GASMED", "GRA", "SAR", "TFL"}
+def test_packaged_base_file_gives_the_source_model_curves(opensim_samples):
+    """The curves built from knee3d's Lenhart 2015 muscle file ([hill] and the per-muscle passive
+    strains) are those OpenSim builds from lenhart2015.osim's own muscle elements (vasmed_r:
+    passive strain 2; semiten_r: default 0.7; both active minimum_value 0; default tendon)."""
+    from knee3d.muscle_parameters import base_muscle_file, load_muscle_set
+    ms = load_muscle_set(base_muscle_file())
+    h = ms.hill
+    act = active_force_length_curve(h.active_min_norm_fiber_length, h.active_transition_norm_fiber_length,
+                                    h.active_max_norm_fiber_length, h.active_shallow_ascending_slope,
+                                    h.active_minimum_value)
+    ref = opensim_samples["active_lenhart"]
+    np.testing.assert_allclose(act(ref[:, 0]), ref[:, 1], rtol=0, atol=VALUE_TOL)
     for muscle, passive in (("VMED", "passive_lenhart"), ("GASMED", "passive_lenhart"),
                             ("TEN", "passive_default"), ("BFSH", "passive_default")):
-        act, pas, ten = lenhart2015_curves(muscle)
-        for curve, ref in ((act, opensim_samples["active_lenhart"]), (pas, opensim_samples[passive]),
-                           (ten, opensim_samples["tendon_default"])):
-            np.testing.assert_allclose(curve(ref[:, 0]), ref[:, 1], rtol=0, atol=VALUE_TOL)
-    with pytest.raises(ParameterError, match="muscle"):
-        lenhart2015_curves("SOL")
+        m = ms.muscle(muscle)
+        e1 = h.passive_strain_at_one_norm_force if m.passive_strain_at_one_norm_force is None \
+            else m.passive_strain_at_one_norm_force
+        ref = opensim_samples[passive]
+        np.testing.assert_allclose(fiber_force_length_curve(0.0, e1)(ref[:, 0]), ref[:, 1], rtol=0, atol=VALUE_TOL)
+    ten = tendon_force_length_curve()
+    # knee3d's linear tendon passes through the file's tendon curve at one normalized force
+    assert ten(1.0 + h.tendon_strain_at_one_norm_force) == pytest.approx(1.0, abs=1e-12)
 
 
 def _grid(curve, n=1201):
