@@ -281,7 +281,7 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--task", required=True, choices=["extension", "flexion"])
     sp.add_argument("--angles", default="0:90:5", help="angles in deg (default 0:90:5)")
     sp.add_argument("--out", required=True, help="output folder (<task>.csv)")
-    sp.add_argument("--cocontraction", type=float, default=0.0, help="antagonist activation (default 0)")
+    sp.add_argument("--cocontraction", type=float, default=0.0, help="antagonist activation (default 0; never below the muscle file's minimum_activation, 0.01 for the packaged muscles)")
     isometric_common(sp)
     sp.set_defaults(func=cmd_sweep)
 

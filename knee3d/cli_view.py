@@ -41,7 +41,7 @@ def register(sub) -> None:
     sp.add_argument("--serve", action="store_true",
                     help="show the scene in a live meshcat server (runs until Ctrl-C) instead of a static page")
     sp.add_argument("--camera", default="joint", choices=list(CAMERAS), help="initial view (default joint)")
-    sp.add_argument("--cocontraction", type=float, default=0.0, help="antagonist activation (default 0)")
+    sp.add_argument("--cocontraction", type=float, default=0.0, help="antagonist activation (default 0; never below the muscle file's minimum_activation, 0.01 for the packaged muscles)")
     sp.add_argument("--params", default=None, help="knee parameter TOML file (default: the packaged knee)")
     sp.add_argument("--muscles", default=None, help="muscle TOML file (default: the packaged muscles)")
     sp.add_argument("--patellofemoral", default=None, help="patellofemoral TOML file (default: packaged)")

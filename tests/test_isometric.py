@@ -190,3 +190,22 @@ def test_antagonist_homotopy_reaches_the_passive_equilibrium(params):
     assert res.tibia_force_residual_N <= 1e-6 and res.tibia_moment_residual_Nm <= 1e-7
     assert res.patella_unloaded and np.all(st.muscle_forces[antagonists] < 1e-6)
     assert np.all(st.stabilizers.tensions < 1e-6) and st.patellar_ligament_N == 0
+
+
+def test_packaged_knee_reproduces_the_human_torque_data(iknee):
+    """DESIGN 11: the torque-angle curves of the packaged knee (muscles calibrated by
+    `knee3d calibrate-muscles` to these data) lie within one SD of the human mean over 0-90 deg,
+    and maximum extension peaks at mid-range flexion (not near full extension)."""
+    from knee3d.experiments.isometric import isometric_sweep, load_torque_targets
+    targets = load_torque_targets()
+    angles = np.arange(0.0, 91.0, 10.0)
+    for task in ("extension", "flexion"):
+        sw = isometric_sweep(iknee, IsometricTask(task), angles)
+        assert all(r.converged for r in sw.results)
+        torque = np.array([r.torque_Nm for r in sw.results])
+        t = targets[task]
+        mean = np.interp(angles, t["flexion_deg"], t["mean"])
+        sd = np.interp(angles, t["flexion_deg"], t["sd"])
+        assert np.all(np.abs(torque - mean) <= sd), (task, np.round((torque - mean) / sd, 2))
+        if task == "extension":
+            assert 30.0 <= angles[np.argmax(torque)] <= 70.0
