@@ -70,6 +70,10 @@ def test_calibration_recovers_known_scales(params):
     assert res.success, res.message
     assert res.rms_normalized(res.after) < 1e-3 < res.rms_normalized(res.before)
     np.testing.assert_allclose(res.x[known], truth[known], rtol=1e-3)
+    from knee3d.experiments.muscle_calibration import muscle_calibration_report
+    report = muscle_calibration_report(res, "fitted.toml", "model-made torques")
+    assert f"angles within 1 SD of the human mean after the fit: {2 * len(angles)} of {2 * len(angles)}" in report
+    assert report.count("| extension |") == len(angles) and "+0.00 |" in report
     held = np.setdiff1d(np.arange(N), known)
     np.testing.assert_array_equal(res.x[held], 1.0)
     with pytest.raises(Knee3dError, match="unknown calibration scale"):

@@ -366,19 +366,24 @@ def write_calibrated_muscles(res: MuscleCalibrationResult, template_path, out_pa
 
 
 def muscle_calibration_report(res: MuscleCalibrationResult, out_name: str, targets_name: str) -> str:
+    within = res.within_one_sd(res.after)
+    n_in = sum(int(v.sum()) for v in within.values())
+    n_all = sum(v.size for v in within.values())
     lines = ["# Muscle calibration report", "", f"- muscle file written: `{out_name}`",
              f"- torque data: `{targets_name}` (Anderson et al. 2007 fit, 68 kg, 1.77 m)",
              f"- optimizer: Levenberg-Marquardt with the implicit-function-theorem torque Jacobian, {res.evaluations} trial evaluations (both sweeps), {res.seconds:.0f} s; "
              f"{res.message}", f"- angles that failed during the fit (their trials rejected): {res.failed_solves}",
              f"- normalized RMS (model - mean)/SD: before {res.rms_normalized(res.before):.3f}, after "
-             f"{res.rms_normalized(res.after):.3f}", "", "| parameter | start | fitted |", "|---|---:|---:|"]
+             f"{res.rms_normalized(res.after):.3f}",
+             f"- angles within 1 SD of the human mean after the fit: {n_in} of {n_all}", "",
+             "| parameter | start | fitted |", "|---|---:|---:|"]
     lines += [f"| {n} | {a:.4f} | {b:.4f} |" for n, a, b in zip(res.names, res.x0, res.x)]
-    lines += ["", "| task | flexion (deg) | human mean (N m) | SD | model before | model after |",
-              "|---|---:|---:|---:|---:|---:|"]
+    lines += ["", "| task | flexion (deg) | human mean (N m) | SD | model before | model after | after: (model - mean)/SD |",
+              "|---|---:|---:|---:|---:|---:|---:|"]
     for task in ("extension", "flexion"):
         t = res.targets[task]
         for i, a in enumerate(res.angles):
-            lines.append(f"| {task} | {a:g} | {np.interp(a, t['flexion_deg'], t['mean']):.1f} | "
-                         f"{np.interp(a, t['flexion_deg'], t['sd']):.1f} | {res.before[task][i]:.1f} | "
-                         f"{res.after[task][i]:.1f} |")
+            mean, sd = np.interp(a, t['flexion_deg'], t['mean']), np.interp(a, t['flexion_deg'], t['sd'])
+            lines.append(f"| {task} | {a:g} | {mean:.1f} | {sd:.1f} | {res.before[task][i]:.1f} | "
+                         f"{res.after[task][i]:.1f} | {(res.after[task][i] - mean) / sd:+.2f} |")
     return "\n".join(lines) + "\n"
