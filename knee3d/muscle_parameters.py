@@ -130,22 +130,13 @@ class HillConstants:
 
 
 @dataclass(frozen=True)
-class ShankParameters:
-    """Shank + foot mass (kg) and centre of mass (m, in tibia_proximal_r), ankle neutral."""
-
-    mass_kg: float
-    center_of_mass: tuple[float, float, float]
-    model_mass_kg: float | None = None
-
-
-@dataclass(frozen=True)
 class MuscleSet:
-    """The muscles (in :data:`MUSCLE_NAMES` order), their wrap objects, curve constants, shank."""
+    """The muscles (in :data:`MUSCLE_NAMES` order), their wrap objects and curve constants. (The
+    shank's mass is knee data: ``KneeParameters.shank``.)"""
 
     muscles: tuple[MuscleParameters, ...]
     wrap_objects: tuple[WrapObject, ...]
     hill: HillConstants = field(default_factory=HillConstants)
-    shank: ShankParameters | None = None
     source: str = ""
 
     @property
@@ -351,15 +342,9 @@ def load_muscle_set(path: str | Path | None = None) -> MuscleSet:
 
     hill = _parse_hill(data["hill"], src)
 
-    shank = None
     if "shank" in data:
-        s = data["shank"]
-        _keys(s, {"mass_kg", "center_of_mass", "model_mass_kg"}, {"mass_kg", "center_of_mass"}, src, "shank")
-        shank = ShankParameters(
-            mass_kg=_number(s["mass_kg"], src, "shank.mass_kg", positive=True),
-            center_of_mass=_vector(s["center_of_mass"], src, "shank.center_of_mass"),
-            model_mass_kg=_number(s["model_mass_kg"], src, "shank.model_mass_kg", positive=True)
-            if "model_mass_kg" in s else None)
+        raise _err(src, "shank", "the shank's mass and centre of mass belong to the knee parameter file "
+                   "([shank] of default.toml), not to the muscle file")
 
     wraps = {name: _parse_wrap(name, t, src) for name, t in data.get("wrap_objects", {}).items()}
 
@@ -374,5 +359,5 @@ def load_muscle_set(path: str | Path | None = None) -> MuscleSet:
     for m in muscles:
         _validate_muscle(m, src, wraps)
     source = data.get("source", {})
-    return MuscleSet(muscles=muscles, wrap_objects=tuple(wraps.values()), hill=hill, shank=shank,
+    return MuscleSet(muscles=muscles, wrap_objects=tuple(wraps.values()), hill=hill,
                      source=str(source.get("reference", src)) if isinstance(source, dict) else src)

@@ -26,7 +26,9 @@ def muscle_set():
 
 @pytest.fixture(scope="module")
 def model(muscle_set):
-    kin = KneeKinematics(muscle_set.shank.mass_kg, muscle_set.shank.center_of_mass)
+    from knee3d.parameters import load_parameters
+    shank = load_parameters().shank
+    kin = KneeKinematics(shank.mass_kg, shank.com_m)
     return kin, MusclePaths(muscle_set)
 
 
@@ -50,7 +52,6 @@ def poses():
 def test_default_file_loads(muscle_set):
     assert muscle_set.names == MUSCLE_NAMES
     assert all(m.max_isometric_force > 0 and m.optimal_fiber_length > 0 for m in muscle_set.muscles)
-    assert muscle_set.shank.mass_kg > muscle_set.shank.model_mass_kg  # scaled 62 -> 68 kg
     with pytest.raises(KeyError, match="valid names"):
         muscle_set.muscle("QUAD")
 
@@ -106,6 +107,13 @@ def test_per_muscle_passive_strain_changes_only_that_muscle(muscle_set):
     i = muscle_set.names.index("VLAT")
     assert stiffer[i] > 1.5 * base[i] > 0
     np.testing.assert_array_equal(np.delete(stiffer, i), np.delete(base, i))
+
+
+def test_shank_mass_belongs_to_the_knee_file(tmp_path):
+    bad = tmp_path / "shank.toml"
+    bad.write_text(base_muscle_file().read_text() + "\n[shank]\nmass_kg = 4.0\ncenter_of_mass = [0.0, -0.25, 0.0]\n")
+    with pytest.raises(ParameterError, match="shank: the shank's mass .* knee parameter file"):
+        load_muscle_set(bad)
 
 
 def test_missing_muscle(tmp_path):

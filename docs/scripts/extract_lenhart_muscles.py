@@ -175,28 +175,8 @@ def main(argv=None):
         "",
     ]
 
-    # ---- shank + foot mass ----
-    masses, coms = [], []
-    for name in SHANK_BODIES:
-        b = model.body(name)
-        masses.append(float(b.find("mass").text))
-        coms.append(model.to_knee_frame(name, vec(b.find("mass_center").text))[1])
-    m_model = sum(masses)
-    com = sum(m * c for m, c in zip(masses, coms)) / m_model
-    scale = SUBJECT_MASS_KG / total_mass
-    lines += [
-        "# Shank + foot (tibia_proximal_r + tibia_r (with fibula; not a separate body) + talus_r",
-        "# + calcn_r + toes_r), ankle and mtp neutral. Masses from the <mass> of each Body; the model's",
-        f"# whole-body mass is {total_mass:.6g} kg, so mass is scaled by {SUBJECT_MASS_KG:g}/{total_mass:.6g}",
-        f"# = {scale:.6g} (uniform mass scaling to the 68 kg subject). The centre of mass is the",
-        "# mass-weighted mean of the body <mass_center>s in tibia_proximal_r, NOT scaled (knee3d keeps",
-        "# the source geometry unscaled, consistent with the muscle paths).",
-        "[shank]",
-        f"model_mass_kg = {float(m_model)!r}",
-        f"mass_kg = {float(m_model * scale)!r}",
-        f"center_of_mass = {fmt(com)}  # m, in tibia_proximal_r",
-        "",
-    ]
+    # the shank's mass and centre of mass are knee data: [shank] of knee3d/data/default.toml
+    # (docs/scripts/assemble_base_parameters.py), not repeated here
 
     # ---- Hill-model constants: the curves of the file's Millard2012EquilibriumMuscles ----
     curves = {kim: millard_curve_properties(next(e for e in model.root.iter("Millard2012EquilibriumMuscle")
