@@ -147,6 +147,29 @@ def test_model_paths_reach_muscles_and_validate(model):
         model.with_values({"ligaments.XYZ.stiffness": 5000.0})
 
 
+def test_model_paths_reach_the_patellofemoral_joint(model):
+    """Stabilizer stiffness and reference strain and the patellar ligament's length are addressable,
+    copied, validated like the file loader does, and expand from '*'; the built knee uses them."""
+    from knee3d.experiments.sensitivity.space import space_from_dict
+    new = model.with_value("patellofemoral.stabilizers.lPFL.stiffness", 2000.0)
+    assert new.get_value("patellofemoral.stabilizers.lPFL.stiffness") == 2000.0
+    assert model.get_value("patellofemoral.stabilizers.lPFL.stiffness") != 2000.0  # a copy
+    L = model.get_value("patellofemoral.patellar_ligament.length_zero_pose_m")
+    assert new.with_value("patellofemoral.patellar_ligament.length_zero_pose_m", 1.02 * L).build().pl_length == \
+        pytest.approx(1.02 * L)
+    assert new.build().stabilizers.stiffness[1] == 2000.0
+    for path, value, message in (("patellofemoral.stabilizers.lPFL.stiffness", -1.0, "must be > 0"),
+                                 ("patellofemoral.stabilizers.mPFL.reference_strain", -1.5, "must exceed -1"),
+                                 ("patellofemoral.stabilizers.xPFL.stiffness", 1.0, "unknown stabilizer 'xPFL'"),
+                                 ("patellofemoral.patellar_ligament.slack", 1.0, "no patellar-ligament field"),
+                                 ("patellofemoral.groove.medial", 1.0, "patellofemoral paths are")):
+        with pytest.raises(ParameterError, match=message):
+            model.with_value(path, value)
+    space = space_from_dict({"parameters": [{"path": "patellofemoral.stabilizers.*.stiffness",
+                                             "relative": [0.5, 2.0]}]}, model)
+    assert space.names == ["patellofemoral.stabilizers.mPFL.stiffness", "patellofemoral.stabilizers.lPFL.stiffness"]
+
+
 # ----------------------------------------------------------------------------------------------
 # outputs
 

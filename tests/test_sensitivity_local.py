@@ -77,6 +77,30 @@ def test_unloaded_patella_uses_the_tibial_subsystem(model, space):
     assert np.isfinite(ls.derivative[:, 0, ls.columns.index("lig_pPC_N")]).all()
 
 
+def test_patellofemoral_parameters_by_ift_match_finite_differences(model):
+    """Stabilizer and patellar-ligament parameters enter only the patellar equations; their IFT
+    derivatives agree with re-solved finite differences (loaded patella, deep extension where the
+    lPFL is taut)."""
+    pf_space = space_from_dict({"parameters": [
+        {"path": "patellofemoral.stabilizers.lPFL.stiffness", "relative": [0.5, 2.0]},
+        {"path": "patellofemoral.stabilizers.lPFL.reference_strain", "offset": [-0.02, 0.02]},
+        {"path": "patellofemoral.patellar_ligament.length_zero_pose_m", "relative": [0.98, 1.02]}]}, model)
+    nominal = nominal_solution(model, "extension", (80.0,))
+    assert nominal.rows[0]["pfl_lPFL_N"] > 10.0
+    ls = local_sensitivities(model, pf_space, nominal)
+    fd = fd_sensitivities(model, pf_space, nominal)
+    assert ls.status == ["ok"] and fd.status == ["ok"]
+    cols = ("torque_Nm", "pf_total_N", "patellar_ligament_N", "quadriceps_N", "patella_tilt_deg", "tibia_ap_mm",
+            "pfl_lPFL_N")
+    assert _compare(ls, fd, cols, 1e-5) >= 6
+    # the stabilizer's force grows with its stiffness and its reference strain
+    k = ls.columns.index("pfl_lPFL_N")
+    assert ls.derivative[0, 0, k] > 0 and ls.derivative[1, 0, k] > 0
+    # a longer patellar ligament (patella alta) changes the extensor mechanism: the torque responds
+    k = ls.columns.index("torque_Nm")
+    assert abs(ls.derivative[2, 0, k]) > 1.0
+
+
 def test_local_table_elasticities(model, space):
     nominal = nominal_solution(model, "extension", (45.0,))
     ls = local_sensitivities(model, space, nominal)

@@ -8,6 +8,9 @@ the pad distance. Paths:
 * ``muscles.<NAME>.<field>`` with field ``max_isometric_force``, ``optimal_fiber_length``,
   ``tendon_slack_length`` or ``pennation_angle_at_optimal`` (``..._deg`` for degrees), and
   ``muscles.hill.<constant>`` (Hill curve constants);
+* ``patellofemoral.stabilizers.<mPFL|lPFL>.stiffness`` (N per unit strain) or ``.reference_strain``,
+  and ``patellofemoral.patellar_ligament.length_zero_pose_m`` (the inextensible patellar ligament's
+  length);
 * ``pad_distance_m``.
 
 A changed bundle is a validated copy; an unknown path raises ``ParameterError`` naming it and the
@@ -57,13 +60,15 @@ class ModelParameters:
             return self.pad_distance_m
         if root == "muscles":
             return _muscle_get(self.muscles, path)
+        if root == "patellofemoral":
+            return _pf_get(self.patellofemoral, path)
         if root in KNEE_ROOTS:
             try:
                 return self.knee.get_value(path)
             except KeyError as exc:
                 raise ParameterError(exc.args[0]) from None
         raise ParameterError(f"{path}: unknown parameter root {root!r}; valid: {', '.join(KNEE_ROOTS)}, "
-                             "muscles, pad_distance_m")
+                             "muscles, patellofemoral, pad_distance_m")
 
     def with_value(self, path: str, value) -> "ModelParameters":
         """A validated copy with the value at ``path`` replaced."""
@@ -75,6 +80,8 @@ class ModelParameters:
             return dataclasses.replace(self, pad_distance_m=v)
         if root == "muscles":
             return dataclasses.replace(self, muscles=_muscle_with(self.muscles, path, value))
+        if root == "patellofemoral":
+            return dataclasses.replace(self, patellofemoral=_pf_with(self.patellofemoral, path, value))
         self.get_value(path)  # unknown paths -> ParameterError
         try:
             knee = self.knee.with_value(path, value)
@@ -108,7 +115,10 @@ class ModelParameters:
             return COMPARTMENTS
         if prefix == "muscles":
             return tuple(self.muscles.names)
-        raise ParameterError(f"'*' may follow ligaments, contact, condyles, plateaus or muscles, not {prefix!r}")
+        if prefix == "patellofemoral.stabilizers":
+            return tuple(st.name for st in self.patellofemoral.stabilizers)
+        raise ParameterError("'*' may follow ligaments, contact, condyles, plateaus, muscles or "
+                             f"patellofemoral.stabilizers, not {prefix!r}")
 
     def digest(self) -> str:
         """A stable fingerprint of every value (reprs of the frozen dataclasses)."""
@@ -155,6 +165,52 @@ def _muscle_with(ms: MuscleSet, path: str, value) -> MuscleSet:
     if fld.endswith("_deg"):
         fld, v = fld[:-4], math.radians(v)
     return ms.replace_muscle(name, **{fld: v})
+
+
+PF_STABILIZER_FIELDS = ("stiffness", "reference_strain")
+PF_LIGAMENT_FIELDS = ("length_zero_pose_m",)
+
+
+def _pf_parts(pf: PatellofemoralGeometry, path: str):
+    """(kind, index or None, field) of a patellofemoral path; ParameterError naming the choices."""
+    parts = path.split(".")
+    names = [st.name for st in pf.stabilizers]
+    if len(parts) == 4 and parts[1] == "stabilizers":
+        if parts[2] not in names:
+            raise ParameterError(f"{path}: unknown stabilizer {parts[2]!r}; valid: {', '.join(names)}")
+        if parts[3] not in PF_STABILIZER_FIELDS:
+            raise ParameterError(f"{path}: no stabilizer field {parts[3]!r}; valid: {', '.join(PF_STABILIZER_FIELDS)}")
+        return "stabilizers", names.index(parts[2]), parts[3]
+    if len(parts) == 3 and parts[1] == "patellar_ligament":
+        if parts[2] not in PF_LIGAMENT_FIELDS:
+            raise ParameterError(f"{path}: no patellar-ligament field {parts[2]!r}; valid: {', '.join(PF_LIGAMENT_FIELDS)}")
+        return "patellar_ligament", None, parts[2]
+    raise ParameterError(f"{path}: patellofemoral paths are patellofemoral.stabilizers.<{'|'.join(names)}>."
+                         f"<{'|'.join(PF_STABILIZER_FIELDS)}> or patellofemoral.patellar_ligament.length_zero_pose_m")
+
+
+def _pf_get(pf: PatellofemoralGeometry, path: str):
+    kind, i, fld = _pf_parts(pf, path)
+    obj = pf.stabilizers[i] if kind == "stabilizers" else pf.patellar_ligament
+    return getattr(obj, fld)
+
+
+def _pf_with(pf: PatellofemoralGeometry, path: str, value) -> PatellofemoralGeometry:
+    """A copy with one stabilizer or patellar-ligament value replaced, checked as the file loader does
+    (stiffness and length > 0, reference strain > -1)."""
+    kind, i, fld = _pf_parts(pf, path)
+    v = float(value)
+    if not math.isfinite(v):
+        raise ParameterError(f"{path}: must be finite, got {value}")
+    if fld == "reference_strain" and not v > -1.0:
+        raise ParameterError(f"{path}: must exceed -1, got {v}")
+    if fld != "reference_strain" and not v > 0.0:
+        raise ParameterError(f"{path}: must be > 0, got {v}")
+    if kind == "stabilizers":
+        stabs = list(pf.stabilizers)
+        stabs[i] = dataclasses.replace(stabs[i], **{fld: v})
+        return dataclasses.replace(pf, stabilizers=tuple(stabs))
+    return dataclasses.replace(pf, patellar_ligament=dataclasses.replace(pf.patellar_ligament, **{fld: v}))
 
 
 # ----------------------------------------------------------------------------------------------
