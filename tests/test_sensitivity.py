@@ -213,6 +213,11 @@ def test_sobol_of_an_additive_function(model):
         assert r["S1"] == pytest.approx(e, abs=0.05) and r["ST"] == pytest.approx(e, abs=0.05)
     with pytest.raises(Knee3dError, match="power of 2"):
         global_.design(space, "sobol", 100)
+    # the bootstrap intervals are reproducible, also with the default seed 0
+    y = {"y": U @ a + np.sin(5 * U[:, 0]) * U[:, 1]}
+    first, again = (global_.analyze(space, "sobol", U, y) for _ in range(2))
+    assert [r["S1_conf"] for r in first] == [r["S1_conf"] for r in again]
+    assert [r["ST_conf"] for r in first] == [r["ST_conf"] for r in again]
 
 
 def test_failed_samples_refused_or_their_groups_dropped(model):

@@ -113,7 +113,9 @@ def analyze(space, method: str, U, outputs: dict, levels: int = 4, second_order:
                 if np.ptp(y[keep]) == 0:
                     rows += _empty(name, space, method, "not analysed: the output is constant over the samples")
                     continue
-                res = sobol.analyze(problem, y[keep], calc_second_order=second_order, seed=seed)
+                # SALib seeds the bootstrap only for a true-valued seed: 0 would leave the confidence
+                # intervals unseeded (not reproducible), so seed + 1 is passed
+                res = sobol.analyze(problem, y[keep], calc_second_order=second_order, seed=seed + 1)
                 for j, p in enumerate(space.parameters):
                     rows.append({"output": name, "parameter": p.name, "S1": float(res["S1"][j]),
                                  "S1_conf": float(res["S1_conf"][j]), "ST": float(res["ST"][j]),
