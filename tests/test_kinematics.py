@@ -1,5 +1,4 @@
 import numpy as np
-import pinocchio as pin
 
 from knee3d.kinematics import NQ, KneeKinematics, point_jacobians, wrench_generalized_force
 from conftest import central_difference

@@ -3,7 +3,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from knee3d.kinematics import NQ
-from knee3d.ligaments import LigamentSet, blankevoort_energy, blankevoort_force
+from knee3d.ligaments import blankevoort_energy, blankevoort_force
 from conftest import central_difference
 
 

@@ -31,7 +31,6 @@ from pathlib import Path
 import numpy as np
 
 HIP_FLEXION_DEG = 60.0
-SUBJECT_MASS_KG = 68.0
 
 # knee3d name -> Lenhart name (Kim 1998 muscle set)
 MUSCLES = {
@@ -39,7 +38,6 @@ MUSCLES = {
     "BFSH": "bfsh_r", "BFLH": "bflh_r", "TEN": "semiten_r", "MEM": "semimem_r",
     "GASLAT": "gaslat_r", "GASMED": "gasmed_r", "GRA": "grac_r", "SAR": "sart_r", "TFL": "tfl_r",
 }
-SHANK_BODIES = ("tibia_proximal_r", "tibia_r", "talus_r", "calcn_r", "toes_r")
 
 
 def vec(text: str) -> np.ndarray:
@@ -144,10 +142,7 @@ def main(argv=None):
     ap.add_argument("--out", default=str(Path(__file__).resolve().parents[2] / "knee3d/data/muscles-lenhart2015-base.toml"))
     args = ap.parse_args(argv)
     model = Lenhart(Path(args.osim))
-    total_mass = sum(float(b.find("mass").text) for b in model.root.iter("Body"))
     wraps = model.wrap_objects()
-    knee_body = {"femur_r": "femur", "tibia_r": "tibia", "patella_r": "patella",
-                 "femur_distal_r": "femur", "tibia_proximal_r": "tibia"}
 
     lines = [
         "# knee3d default musculotendon data: the 13 muscles of Kim (1998) from Lenhart et al. (2015).",

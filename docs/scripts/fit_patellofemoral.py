@@ -405,7 +405,7 @@ def write_toml(path, axis, grooves, facets, lig, stabs):
     a("[groove]")
     a(f"femoral_cartilage_thickness_m = {CARTILAGE_M!r}  # Lenhart 2015 nominal 3 mm; bone faces offset by it before the fit")
     a(f"axis_point_m = {fmt(axis)}  # (x_c, y_c) of the polar axis (parallel to z_F); grid search minimizing the rms of unconstrained fits to the raw samples")
-    a(f"# each portion: rho = P4 fitted to the CONVEX HULL of its samples (a flat facet touches only the hull), area weighted")
+    a("# each portion: rho = P4 fitted to the CONVEX HULL of its samples (a flat facet touches only the hull), area weighted")
     a(f"# least squares (SLSQP) with k1 >= {K_MIN_PER_M} 1/m at the nodes of a {CONVEX_GRID[0]} x {CONVEX_GRID[1]} grid over "
       f"theta_range x support_z_min..max (docs/patellofemoral.md)")
     for side in ("medial", "lateral"):

@@ -18,7 +18,7 @@ from typing import Callable
 import numpy as np
 
 from ..equilibrium import FREE, SolverOptions, TibialLoad, solve_equilibrium
-from ..isometric import FLEXION, IsometricKnee, IsometricResult, IsometricTask, solve_isometric
+from ..isometric import IsometricKnee, IsometricResult, IsometricTask, solve_isometric
 from ..patellofemoral import seat_patella
 from ..errors import ContactError
 from ..muscles import MuscleSolveError
