@@ -1469,12 +1469,6 @@ class MusclePaths:
 # ----------------------------------------------------------------------------------------------
 # Hill-type musculotendon model, isometric (Zajac 1989; Millard 2012 or Thelen 2003 curves; linear tendon)
 
-def active_force_length(l_norm, width):
-    """Thelen (2003) active force-length Gaussian f_L = exp(-(l-1)^2/gamma) and df_L/dl."""
-    f = np.exp(-(l_norm - 1.0) ** 2 / width)
-    return f, -2.0 * (l_norm - 1.0) / width * f
-
-
 PASSIVE_ONSET_BLEND = 0.005  # half-width (in l/l0) of the C1 blend at the passive curve's onset
 
 
@@ -1533,25 +1527,6 @@ class HillModel:
         self.passive_strain = np.array([h.passive_strain_at_one_norm_force if m.passive_strain_at_one_norm_force is None
                                         else m.passive_strain_at_one_norm_force for m in ms])
         self._curves = _curve_arrays(h, self.passive_strain)
-
-    def fiber_force_along_tendon(self, x, activation):
-        """F_M cos(alpha) as a function of the projected fibre length x, and its x-derivative."""
-        x = np.asarray(x, float)
-        a = np.broadcast_to(np.asarray(activation, float), self.F0.shape)
-        F = np.empty(self.F0.shape)
-        dF = np.empty(self.F0.shape)
-        kind, consts, act, pas = self._curves
-        for m in range(F.size):
-            F[m], dF[m] = _fiber_force_scalar(x[m], a[m], self.F0[m], self.l0[m], self.width[m], kind, consts,
-                                              self.passive_strain[m], act[0], act[1], act[2], pas[0][m], pas[1][m],
-                                              pas[2][m])
-        return F, dF
-
-    def residual(self, tendon_force, length, activation):
-        """f(F_T, L_MT, a) = F_T - F_M cos(alpha) (N), evaluated directly."""
-        lt = self.lts * (1.0 + self.hill.tendon_strain_at_one_norm_force * tendon_force / self.F0)
-        F, _ = self.fiber_force_along_tendon(length - lt, activation)
-        return tendon_force - F
 
     def solve(self, length, activation, tol: float = 1e-10, max_iter: int = 100,
               strict: bool = True) -> HillSolution:

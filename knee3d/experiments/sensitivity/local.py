@@ -77,6 +77,14 @@ def _setup(space, nominal, rel_step):
     return IsometricTask(nominal.task), columns, values, deriv, steps, pose_cols
 
 
+def _central(ys, h, unloaded, pose_cols):
+    """(y(+h) - y(-h)) / 2h; NaN in the patella-pose columns of an unloaded patella (not differentiated)."""
+    d = (ys[0] - ys[1]) / (2 * h)
+    if unloaded:
+        d[pose_cols] = np.nan
+    return d
+
+
 def local_sensitivities(model: ModelParameters, space: ParameterSpace, nominal: NominalSolution,
                         rel_step: float = DEFAULT_REL_STEP, progress=None) -> LocalSensitivities:
     """d(every output column)/d(every parameter) at every angle of ``nominal``, by the IFT."""
@@ -127,10 +135,7 @@ def local_sensitivities(model: ModelParameters, space: ParameterSpace, nominal: 
                 n_eval += 2
             # else: the parameter does not enter the equations here (e.g. a slack bundle's stiffness),
             # dz*/dx = 0 exactly and the rows at z* are already the answer
-            d = (ys[0] - ys[1]) / (2 * h)
-            if nominal.unloaded[i]:
-                d[pose_cols] = np.nan
-            deriv[j, i] = d
+            deriv[j, i] = _central(ys, h, nominal.unloaded[i], pose_cols)
         if progress:
             progress(1)
     return LocalSensitivities(space, nominal, columns, values, deriv, status, steps, "ift",
@@ -164,10 +169,7 @@ def fd_sensitivities(model: ModelParameters, space: ParameterSpace, nominal: Nom
                 ys.append(_vector(isometric_columns(k, res), columns))
             if ys is None:
                 continue
-            d = (ys[0] - ys[1]) / (2 * h)
-            if nominal.unloaded[i]:
-                d[pose_cols] = np.nan
-            deriv[j, i] = d
+            deriv[j, i] = _central(ys, h, nominal.unloaded[i], pose_cols)
         if progress:
             progress(1)
     out = LocalSensitivities(space, nominal, columns, values, deriv, status, steps, "fd",
