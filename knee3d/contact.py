@@ -44,6 +44,7 @@ K_G from its closed-form gradient.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 from dataclasses import dataclass
@@ -55,6 +56,7 @@ from .errors import ContactError
 from .kinematics import BodyState, lu_solve_kernel
 from .parameters import COMPARTMENTS, KneeParameters
 from .surfaces import Plane, Quadric, QuadricStack
+from .workspace import WarmStart
 
 _PERIPHERY = {"medial": -1.0, "lateral": +1.0}
 _MAX_STEP_M = 0.005
@@ -188,33 +190,32 @@ class TibiofemoralContact:
         # condyles: perturbing a ligament or a modulus does not re-tessellate)
         self._samples = [_condyle_samples(tuple(params.condyles[c].center_m), tuple(params.condyles[c].semi_axes_m))
                          for c in COMPARTMENTS]
-        self._warm = [None, None]
         self._stack = QuadricStack(self.femoral_surfaces)  # both compartments at once
         self._sample_points = np.array([v for v, _ in self._samples])
         self._sample_normals = np.array([g for _, g in self._samples])
 
     # ------------------------------------------------------------------------------------------
-    def find_contact_points(self, normals: np.ndarray, max_iter: int = 50):
+    def workspace(self) -> WarmStart:
+        """The warm starts of the two contact points (one per KneeData; none kept here)."""
+        return WarmStart(2, 3)
+
+    def find_contact_points(self, normals: np.ndarray, max_iter: int = 50, workspace: WarmStart | None = None):
         """Solve the contact conditions n + mu grad f(x) = 0, f(x) = 0 for both compartments.
 
-        Newton on (x, mu) from the last solution (warm start), each iterate projected back onto
-        the surface; a compartment that fails is retried from the surface sample whose normal
-        is closest to -n. Returns (x (2, 3), mu (2,), iterations). Raises ContactError.
-        (Compiled: :func:`_tf_find`.)
+        Newton on (x, mu) from the last solution in ``workspace`` (warm start; cold without one),
+        each iterate projected back onto the surface; a compartment that fails is retried from the
+        surface sample whose normal is closest to -n. Returns (x (2, 3), mu (2,), iterations).
+        Raises ContactError. (Compiled: :func:`_tf_find`.)
         """
         st = self._stack
-        warm, has_warm = self._warm_arrays()
-        x, mu, it, ok, res, singular = _tf_find(np.ascontiguousarray(normals, dtype=float), warm, has_warm,
+        ws = self.workspace() if workspace is None else workspace
+        x, mu, it, ok, res, singular = _tf_find(np.ascontiguousarray(normals, dtype=float), ws.values, ws.known,
                                                 self._sample_points, self._sample_normals, st.A, st.b, st.c,
-                                                st.hessian(), int(max_iter))
-        self._check_found(x, it, ok, res, singular)
+                                                st.hessians, int(max_iter))
+        self._check_found(x, it, ok, res, singular, ws)
         return x, mu, it
 
-    def _warm_arrays(self):
-        has = np.array([w is not None for w in self._warm])
-        return np.array([w if w is not None else (0.0, 0.0, 0.0) for w in self._warm], float), has
-
-    def _check_found(self, x, it, ok, res, singular):
+    def _check_found(self, x, it, ok, res, singular, ws):
         if singular:
             raise np.linalg.LinAlgError("Singular matrix")
         if not (ok[0] and ok[1]):
@@ -222,35 +223,43 @@ class TibiofemoralContact:
             raise ContactError(f"{self.names[i]} tibiofemoral contact point not found: Newton stopped after "
                                f"{it} iterations at x = [{' '.join(f'{v:.8g}' for v in x[i])}] m with residual "
                                f"{res[i]:.3e}")
-        self._warm = [x[0].copy(), x[1].copy()]
+        ws.values[...] = x
+        ws.known[...] = True
 
     # ------------------------------------------------------------------------------------------
-    def evaluate(self, tibia: BodyState, derivatives: bool = True, details: bool = True) -> ContactState:
+    def evaluate(self, tibia: BodyState, derivatives: bool = True, details: bool = True,
+                 workspace: WarmStart | None = None) -> ContactState:
         """Contact state at the tibial pose; ``details`` adds principal radii and contact ellipses
-        (not needed by the residual)."""
+        (not needed by the residual). ``workspace``: the warm starts to use and update (from
+        :meth:`workspace`; without one the contact points are found cold)."""
         st = self._stack
-        warm, has_warm = self._warm_arrays()
+        ws = self.workspace() if workspace is None else workspace
         (normals, planes, xs, mus, it, ok, res, singular, depth, dpos, F, U, f, df, dx, peak, crushed) = _tf_evaluate(
-            tibia.rotation, tibia.translation, tibia.jacobian, self.plane_normals_body, self.plane_points_body, warm,
-            has_warm, self._sample_points, self._sample_normals, st.A, st.b, st.c, st._H, st._adjH, st._detH,
-            self.aggregate_modulus, self.layer_thickness, self._law_codes, derivatives, 50)
-        self._check_found(xs, it, ok, res, singular)
+            tibia.rotation, tibia.translation, tibia.jacobian, self.plane_normals_body, self.plane_points_body,
+            ws.values, ws.known, self._sample_points, self._sample_normals, st.A, st.b, st.c, st.hessians,
+            st.hessian_adjugates, st.hessian_determinants, self.aggregate_modulus, self.layer_thickness,
+            self._law_codes, derivatives, 50)
+        self._check_found(xs, it, ok, res, singular, ws)
         if crushed >= 0:
             self._crushed(crushed, depth[crushed])
         if not derivatives:
             df = dx = None
-        radii = np.full((2, 2), np.nan)
-        dirs = np.full((2, 2, 3), np.nan)
-        if details:
-            for i in range(2):
-                k, d1, d2 = self._stack.principal_curvatures(xs[i], i)
-                radii[i], dirs[i] = 1.0 / k, (d1, d2)
-            semi = np.sqrt(2 * radii * dpos[:, None])
-            area = np.pi * semi[:, 0] * semi[:, 1]
-        else:  # (radii unknown)
-            semi, area = np.full((2, 2), np.nan), np.full(2, np.nan)
-        return ContactState(xs, xs + depth[:, None] * normals, normals, depth, depth / self.layer_thickness, radii,
-                            dirs, F, semi, area, peak, float(U), f, df, dx)
+        nan2 = np.full((2, 2), np.nan)
+        state = ContactState(xs, xs + depth[:, None] * normals, normals, depth, depth / self.layer_thickness, nan2,
+                             np.full((2, 2, 3), np.nan), F, nan2.copy(), np.full(2, np.nan), peak, float(U), f, df, dx)
+        return self.with_details(state) if details else state
+
+    def with_details(self, state: ContactState) -> ContactState:
+        """``state`` with the principal radii and directions at its contact points and the contact
+        ellipses (semi-axes a_i = sqrt(2 R_i delta), area pi a_1 a_2) filled in."""
+        radii = np.empty((2, 2))
+        dirs = np.empty((2, 2, 3))
+        for i in range(2):
+            k, d1, d2 = self._stack.principal_curvatures(state.femur_points[i], i)
+            radii[i], dirs[i] = 1.0 / k, (d1, d2)
+        semi = np.sqrt(2 * radii * np.maximum(state.depth, 0.0)[:, None])
+        return dataclasses.replace(state, radii=radii, principal_directions=dirs, semi_axes=semi,
+                                   area=np.pi * semi[:, 0] * semi[:, 1])
 
     def _crushed(self, i, depth):
         h = self.layer_thickness[i]

@@ -11,9 +11,12 @@ with tau = J^T f for the point forces, assembled per body through its world wren
 component is the reaction of the rig that holds phi (reported as ``flexion_moment_Nm``).
 The Jacobian dr/dq is exact (analytic force derivatives, exact kinematic derivatives).
 
-Newton's method: the step solves J dx = -r; it is limited to 2 mm / 0.05 rad, globalized by a
-backtracking (Armijo) line search on 0.5 |S r|^2 (S scales moments by 1/0.05 m to newtons), and
-falls back to Levenberg-Marquardt steps when the Newton step does not descend. Convergence means
+The knee is a :class:`~knee3d.model.KneeModel` of four elements (ligament bundles, tibiofemoral
+contact, the rig's load, gravity) and the problem an :class:`~knee3d.problems.EquilibriumProblem`
+(free: the five tibial coordinates other than flexion; balanced: the same five rows), solved by
+:func:`~knee3d.problems.newton`: the step solves J dx = -r; it is limited to 2 mm / 0.05 rad,
+globalized by a backtracking (Armijo) line search on 0.5 |S r|^2 (S scales moments by 1/0.05 m to
+newtons), and falls back to Levenberg-Marquardt steps when the Newton step does not descend. Convergence means
 every force residual <= ``force_tol_N`` and every moment residual <= ``moment_tol_Nm``; a
 converged point whose Jacobian is singular (condition number above ``max_condition``) is reported
 as not unique. A solve that stops for any other reason returns ``converged=False`` with the
@@ -23,16 +26,20 @@ answer.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from .contact import ContactState, TibiofemoralContact
-from .errors import ContactError, EquilibriumNotConverged
-from .kinematics import (FLEXION, NQ, TIBIA, KneeKinematics, KinematicState, cross, point_jacobians,
-                         wrench_generalized_force)
+from .elements import Gravity, PathBundles, TibialRigLoad
+from .elements import TibiofemoralContact as TibiofemoralContactElement
+from .errors import EquilibriumNotConverged
+from .kinematics import FLEXION, NQ, KneeKinematics, KinematicState
 from .ligaments import LigamentSet, LigamentState
+from .model import KneeData, KneeModel
 from .parameters import KneeParameters
+from .problems import (ContinuationRules, EquilibriumProblem, IterationRecord, SolverOptions, Status,  # noqa: F401
+                       continuation, newton)
 
 FREE = np.array([0, 1, 2, 4, 5])  # tibial coordinates solved for (flexion prescribed)
 TRANSLATIONS = np.array([0, 1, 2])
@@ -40,6 +47,7 @@ ROTATIONS = np.array([3, 4])  # positions within FREE
 MOMENT_SCALE_M = 0.05
 STANDARD_GRAVITY = 9.80665
 SEATED_GRAVITY = np.array([-STANDARD_GRAVITY, 0.0, 0.0])  # thigh horizontal: gravity along -x_F
+TIBIA_FREE = ("tibia_anterior", "tibia_proximal", "tibia_lateral", "tibia_adduction", "tibia_internal_rotation")
 
 
 @dataclass(frozen=True)
@@ -69,18 +77,6 @@ class TibialLoad:
                           self.internal_moment_Nm + other.internal_moment_Nm)
 
 
-@dataclass(frozen=True)
-class SolverOptions:
-    force_tol_N: float = 1e-6
-    moment_tol_Nm: float = 1e-7
-    max_iterations: int = 60
-    max_translation_step_m: float = 0.002
-    max_rotation_step_rad: float = 0.05
-    max_condition: float = 1e8  # healthy equilibria of the default knee sit near 1e3-1e5
-    armijo: float = 1e-4
-    min_step: float = 1.0 / 256
-
-
 @dataclass
 class KneeState:
     """Everything evaluated at one configuration."""
@@ -94,20 +90,12 @@ class KneeState:
     energy: float  # ligaments + contact (J)
 
 
-@dataclass(frozen=True)
-class IterationRecord:
-    iteration: int
-    residual_norm: float
-    step_length: float
-    step_kind: str
-
-
 @dataclass
 class EquilibriumResult:
     flexion_rad: float
     q: np.ndarray
     converged: bool
-    status: str  # "converged", "singular", "max_iterations", "line_search_failed", "contact_failed"
+    status: str  # a Status: "converged", "singular", "max_iterations", "line_search_failed", "contact_failed"
     message: str
     iterations: int
     residual: np.ndarray  # (5,) N for translations, N m for rotations
@@ -126,7 +114,8 @@ class EquilibriumResult:
 
 
 class PassiveKnee:
-    """Femur, tibia, 12 ligaments and two elastic contacts; built once, evaluated many times."""
+    """Femur, tibia, 12 ligaments and two elastic contacts; built once (constant), evaluated with a
+    :class:`~knee3d.model.KneeData` (``create_data()``) that holds the warm starts."""
 
     def __init__(self, params: KneeParameters):
         self.params = params
@@ -135,58 +124,46 @@ class PassiveKnee:
         frames = {f"lig_{n}_femur": ("femur", p) for n, p in zip(self.ligaments.names, self.ligaments.femur_points)}
         frames.update({f"lig_{n}_tibia": ("tibia", p)
                        for n, p in zip(self.ligaments.names, self.ligaments.tibia_points_body)})
-        self.kinematics = KneeKinematics(params.shank.mass_kg, params.shank.com_m, frames)
+        self.kinematics = KneeKinematics(params.shank.mass_kg, params.shank.com_m, frames,
+                                         getattr(params.shank, "inertia_kg_m2", None))
+        self.model = KneeModel(self.kinematics, [
+            PathBundles("ligaments", self.ligaments),
+            TibiofemoralContactElement("tibiofemoral_contact", self.contact),
+            TibialRigLoad("rig_load"),
+            Gravity("gravity", self.kinematics, "tibia"),
+        ], name="passive knee")
+
+    def create_data(self) -> KneeData:
+        return self.model.create_data()
+
+    def problem(self, flexion_rad: float, load: TibialLoad = TibialLoad(), gravity=None) -> EquilibriumProblem:
+        """The passive equilibrium at ``flexion_rad`` under ``load`` (and ``gravity``, m/s^2, or none)."""
+        return EquilibriumProblem(self.model, TIBIA_FREE, {"tibia_flexion": float(flexion_rad)},
+                                  inputs={"load": load, "gravity": gravity}, moment_scale_m={"tibia": MOMENT_SCALE_M},
+                                  name=f"passive equilibrium at {np.degrees(flexion_rad):.2f} deg")
 
     def evaluate(self, q, load: TibialLoad = TibialLoad(), gravity=None, derivatives: bool = True,
-                 details: bool = True) -> KneeState:
+                 details: bool = True, data: KneeData | None = None) -> KneeState:
         """Generalized forces on the tibia (and their q-derivative) at configuration ``q``."""
-        kin = self.kinematics.compute(q, derivatives, patella=False)
-        tib = kin.tibia
-        lig = self.ligaments.evaluate(kin, derivatives)
-        con = self.contact.evaluate(tib, derivatives, details)
-        x_ext, f_ext, df_ext, m, dm = self._external(kin, load, gravity)
-        # one wrench for every point force on the tibia (contacts, external, gravity); the ligaments
-        # act through their paths: -T dL/dq
-        x = np.concatenate([con.femur_points, x_ext])
-        f = np.concatenate([con.forces_on_tibia, f_ext])
-        df = dx = None
-        if derivatives:
-            df = np.concatenate([con.dforces_dq, df_ext])
-            dx = np.concatenate([con.dpoints_dq, point_jacobians(x_ext, tib.jacobian)])
-        tau, dtau = wrench_generalized_force(tib, x, f, df, moment=m, dmoment_dq=dm, dx_dq=dx)
-        tau = tau + lig.generalized_force
-        if derivatives:
-            dtau = dtau + lig.generalized_force_derivative
-        return KneeState(np.asarray(q, float).copy(), kin, lig, con, tau, dtau, lig.energy + con.energy)
+        data = self.create_data() if data is None else data
+        kin, acc = self.model.assemble(data, np.asarray(q, float), None, {"load": load, "gravity": gravity},
+                                       derivatives)
+        return self._state(np.asarray(q, float), kin, acc, derivatives, details)
 
-    def _external(self, kin: KinematicState, load: TibialLoad, gravity):
-        """Points, forces (and q-derivatives) and pure moment of the rig's load and gravity."""
-        tib = kin.tibia
-        R, t, J = tib.rotation, tib.translation, tib.jacobian
-        phi = kin.q[FLEXION]
-        e_float = np.array([np.cos(phi), -np.sin(phi), 0.0])  # Rz(-phi) x_F
-        y_t = R[:, 1]
-        Jw = J[3:]
-        dy = cross(Jw.T, y_t).T  # (3, nq)
-        pts = [t]
-        forces = [load.anterior_force_N * e_float + load.compression_N * y_t]
-        dforces = [load.compression_N * dy]
-        if gravity is not None:
-            com = tib.points_to_world(np.asarray(self.params.shank.com_m, float)[None])[0]
-            pts.append(com)
-            forces.append(self.params.shank.mass_kg * np.asarray(gravity, float))
-            dforces.append(np.zeros((3, J.shape[1])))
-        moment = load.varus_moment_Nm * e_float + load.internal_moment_Nm * y_t
-        dmoment = load.internal_moment_Nm * dy
-        return np.array(pts), np.array(forces), np.array(dforces), moment, dmoment
+    def _state(self, q, kin, acc, derivatives, details) -> KneeState:
+        lig = acc.evaluations["ligaments"]
+        con = acc.evaluations["tibiofemoral_contact"]
+        if details:
+            con = self.contact.with_details(con)
+        return KneeState(q.copy(), kin, lig, con, acc.tau.copy(), acc.dtau_dq.copy() if derivatives else None,
+                         lig.energy + con.energy)
 
     # ------------------------------------------------------------------------------------------
-    def residual(self, x, flexion_rad, load=TibialLoad(), gravity=None, derivatives=True, details=False):
-        q = self.q_from_free(x, flexion_rad)
-        st = self.evaluate(q, load, gravity, derivatives, details)
-        r = st.generalized_force[FREE]
-        Jr = st.generalized_force_derivative[np.ix_(FREE, FREE)] if derivatives else None
-        return r, Jr, st
+    def residual(self, x, flexion_rad, load=TibialLoad(), gravity=None, derivatives=True, details=False,
+                 data: KneeData | None = None):
+        data = self.create_data() if data is None else data
+        ev = self.problem(flexion_rad, load, gravity).evaluate(data, x, derivatives)
+        return ev.r, ev.J, self._state(ev.q, ev.kin, ev.acc, derivatives, details)
 
     @staticmethod
     def q_from_free(x, flexion_rad) -> np.ndarray:
@@ -203,189 +180,79 @@ class PassiveKnee:
         kin = self.kinematics.compute(q, derivatives=False)
         con = self.contact.evaluate(kin.tibia, derivatives=False, details=False)
         shift = depth_m - con.depth.max()
-        q[TIBIA][:3] += shift * kin.tibia.rotation[:, 1]
+        q[self.kinematics.body_columns("tibia")][:3] += shift * kin.tibia.rotation[:, 1]
         return q[FREE]
 
 
-def _scale():
-    s = np.ones(5)
-    s[ROTATIONS] = 1.0 / MOMENT_SCALE_M
-    return s
-
-
-_S = _scale()
-
-
-def _limit(dx, opts: SolverOptions):
-    trans = np.abs(dx[TRANSLATIONS]).max() / opts.max_translation_step_m
-    rot = np.abs(dx[ROTATIONS]).max() / opts.max_rotation_step_rad
-    worst = max(trans, rot)
-    return dx / worst if worst > 1.0 else dx
-
-
-@dataclass
-class NewtonOutcome:
-    z: np.ndarray
-    r: np.ndarray
-    state: object
-    status: str
-    message: str
-    log: tuple
-    condition: float
-
-
-def newton_solve(fun, z0, scale, converged, limit, options: SolverOptions,
-                 recoverable=(ContactError,)) -> NewtonOutcome:
-    """Globalized Newton on ``fun(z) -> (r, J, state)``.
-
-    The step solves J dz = -r, is limited by ``limit(dz)``, and is accepted by a backtracking
-    Armijo line search on 0.5 |scale * r|^2; when the Newton step does not descend,
-    Levenberg-Marquardt steps with growing damping are tried. ``converged(r)`` decides
-    convergence; a converged point whose scaled Jacobian has a condition number above
-    ``options.max_condition`` is reported as "singular". Exceptions in ``recoverable`` raised at a
-    trial point shorten the step; raised at the start they end the solve ("contact_failed").
-    """
-    opts = options
-    z = np.array(z0, float)
-    n = z.size
-    log = []
-    status, message = "max_iterations", f"no convergence in {opts.max_iterations} iterations"
-    lam = 0.0
-    state = None
-    r = np.full(n, np.inf)
-    cond = np.inf
-    try:
-        r, Jr, state = fun(z)
-    except recoverable as exc:
-        return NewtonOutcome(z, r, None, "contact_failed", str(exc), (), cond)
-    for it in range(opts.max_iterations + 1):
-        rs = scale * r
-        merit = 0.5 * rs @ rs
-        if converged(r):
-            cond = np.linalg.cond(scale[:, None] * Jr)
-            if cond > opts.max_condition:
-                status, message = "singular", (f"residual meets tolerance but the Jacobian is singular "
-                                               f"(condition {cond:.2e}): the equilibrium is not unique")
-            else:
-                status, message = "converged", "converged"
-            break
-        if it == opts.max_iterations:
-            break
-        accepted = False
-        for kind in ("newton",) + ("lm",) * 6:
-            if kind == "newton":
-                try:
-                    dz = np.linalg.solve(Jr, -r)
-                except np.linalg.LinAlgError:
-                    continue
-                if not np.all(np.isfinite(dz)):
-                    continue
-            else:
-                A = scale[:, None] * Jr
-                lam = max(lam * 10.0, 1e-6 * (np.trace(A.T @ A) / n + 1e-12))
-                dz = np.linalg.solve(A.T @ A + lam * np.eye(n), -A.T @ rs)
-            dz = limit(dz)
-            slope = rs @ (scale * (Jr @ dz))
-            if slope >= 0:
-                continue
-            alpha = 1.0
-            while alpha >= opts.min_step:
-                zt = z + alpha * dz
-                try:
-                    rt, Jt, st = fun(zt)
-                except recoverable:
-                    alpha *= 0.5
-                    continue
-                rts = scale * rt
-                if 0.5 * rts @ rts <= merit + opts.armijo * alpha * slope:
-                    accepted = True
-                    break
-                alpha *= 0.5
-            if accepted:
-                z, r, Jr, state = zt, rt, Jt, st
-                log.append(IterationRecord(it + 1, float(np.linalg.norm(scale * r)), float(alpha), kind))
-                if kind == "newton":
-                    lam = 0.0
-                break
-        if not accepted:
-            status, message = "line_search_failed", "no step reduced the residual (line search and LM failed)"
-            break
-    return NewtonOutcome(z, r, state, status, message, tuple(log), float(cond))
-
-
 def solve_equilibrium(knee: PassiveKnee, flexion_rad: float, load: TibialLoad = TibialLoad(), x0=None,
-                      gravity=None, options: SolverOptions = SolverOptions(), strict: bool = False
-                      ) -> EquilibriumResult:
+                      gravity=None, options: SolverOptions = SolverOptions(), strict: bool = False,
+                      data: KneeData | None = None) -> EquilibriumResult:
     """Newton solve of the passive tibial equilibrium at ``flexion_rad`` (see module docstring).
 
     ``x0``: start for the five free coordinates (a warm start from a neighbouring solution);
-    by default the tibia is seated on the femur at this angle. ``strict=True`` raises
+    by default the tibia is seated on the femur at this angle. ``data``: the warm starts to use
+    (default: a new ``knee.create_data()``). ``strict=True`` raises
     :class:`EquilibriumNotConverged` instead of returning a non-converged result.
     """
-    opts = options
+    data = knee.create_data() if data is None else data
     x = knee.seated_guess(flexion_rad) if x0 is None else np.array(x0, float)
-    out = newton_solve(lambda y: knee.residual(y, flexion_rad, load, gravity), x, _S,
-                       lambda r: _converged(r, opts), lambda dx: _limit(dx, opts), opts)
-    x, r, state, status, message = out.z, out.r, out.state, out.status, out.message
-    if state is not None:
-        state = knee.evaluate(state.q, load, gravity, derivatives=False, details=True)
+    sol = newton(knee.problem(flexion_rad, load, gravity), data, x, options)
+    return equilibrium_result(knee, sol, flexion_rad, load, strict)
+
+
+def equilibrium_result(knee: PassiveKnee, sol, flexion_rad: float, load: TibialLoad, strict: bool = False,
+                       message_prefix: str = "") -> EquilibriumResult:
+    """The passive result of a :class:`~knee3d.problems.Solution` (its state from the last evaluation)."""
+    r = sol.r
+    ev = sol.evaluation
+    state = knee._state(ev.q, ev.kin, ev.acc, ev.J is not None, True) if ev is not None else None
     f_res = float(np.abs(r[TRANSLATIONS]).max())
     m_res = float(np.abs(r[ROTATIONS]).max())
+    message = sol.message if sol.converged else (
+        f"{message_prefix}{sol.message}; stopped after {sol.iterations} iterations at max force residual "
+        f"{f_res:.3e} N, max moment residual {m_res:.3e} N m")
     result = EquilibriumResult(
-        flexion_rad=float(flexion_rad), q=knee.q_from_free(x, flexion_rad), converged=status == "converged",
-        status=status, message=message if status == "converged" else
-        f"{message}; stopped after {len(out.log)} iterations at max force residual {f_res:.3e} N, "
-        f"max moment residual {m_res:.3e} N m",
-        iterations=len(out.log), residual=r.copy(), residual_norm=float(np.linalg.norm(_S * r)),
-        force_residual_N=f_res, moment_residual_Nm=m_res, jacobian_condition=out.condition, log=out.log,
-        state=state, load=load)
+        flexion_rad=float(flexion_rad), q=knee.q_from_free(sol.z, flexion_rad), converged=sol.converged,
+        status=sol.status, message=message, iterations=sol.iterations, residual=r.copy(),
+        residual_norm=sol.residual_norm(), force_residual_N=f_res, moment_residual_Nm=m_res,
+        jacobian_condition=sol.condition, log=sol.log, state=state, load=load)
     if strict and not result.converged:
         raise EquilibriumNotConverged(f"equilibrium at {np.degrees(flexion_rad):.2f} deg flexion: {result.message}",
                                       result)
     return result
 
 
-def _converged(r, opts):
-    return (np.all(np.abs(r[TRANSLATIONS]) <= opts.force_tol_N)
-            and np.all(np.abs(r[ROTATIONS]) <= opts.moment_tol_Nm))
+# load continuation: a quarter of the extra load first, doubled after a success, halved after a
+# failure down to 1e-3 of it, at most 64 solves
+LOAD_CONTINUATION = ContinuationRules(first_step=0.25, max_step=1.0, grow=2.0, max_failures=None, min_step=1e-3,
+                                      max_steps=64, predictor="last")
 
 
 def solve_with_continuation(knee: PassiveKnee, flexion_rad: float, load: TibialLoad = TibialLoad(),
                             x0=None, gravity=None, options: SolverOptions = SolverOptions(),
-                            max_substeps: int = 64) -> EquilibriumResult:
+                            max_substeps: int = 64, data: KneeData | None = None) -> EquilibriumResult:
     """Apply ``load`` in increments (halving on failure) from a converged start.
 
-    Each increment starts from the last converged pose. Returns the final solve (which says
-    whether it converged; a failure names the load fraction reached).
+    Each increment starts from the last converged pose (:func:`~knee3d.problems.continuation`
+    with ``LOAD_CONTINUATION``). Returns the final solve (which says whether it converged; a
+    failure names the load fraction reached).
     """
-    res = solve_equilibrium(knee, flexion_rad, load, x0, gravity, options)
+    data = knee.create_data() if data is None else data
+    res = solve_equilibrium(knee, flexion_rad, load, x0, gravity, options, data=data)
     if res.converged or load == TibialLoad():
         return res
-    # continuation from the unloaded pose
-    start = solve_equilibrium(knee, flexion_rad, TibialLoad(compression_N=load.compression_N), x0, gravity, options)
+    # continuation from the pose under the compression alone
+    base_load = TibialLoad(compression_N=load.compression_N)
+    start = solve_equilibrium(knee, flexion_rad, base_load, x0, gravity, options, data=data)
     if not start.converged:
         return start
-    lo, x = 0.0, start.q[FREE]
-    step = 0.25
-    n = 0
     extra = TibialLoad(load.anterior_force_N, 0.0, load.varus_moment_Nm, load.internal_moment_Nm)
-    base_load = TibialLoad(compression_N=load.compression_N)
-    last = start
-    while lo < 1.0 and n < max_substeps:
-        n += 1
-        hi = min(1.0, lo + step)
-        r = solve_equilibrium(knee, flexion_rad, base_load + extra.scaled(hi), x, gravity, options)
-        if r.converged:
-            lo, x, last = hi, r.q[FREE], r
-            step = min(step * 2, 1.0)
-        else:
-            step *= 0.5
-            last = r
-            if step < 1e-3:
-                break
-    if lo < 1.0:
-        last.converged = False
-        last.message = f"load continuation reached {lo:.3f} of the load: {last.message}"
-        if last.status == "converged":
-            last.status = "max_iterations"
-    return last
+    path = continuation(
+        lambda t, x: solve_equilibrium(knee, flexion_rad, base_load + extra.scaled(t), x, gravity, options, data=data),
+        [(0.0, start.q[FREE])], 1.0, replace(LOAD_CONTINUATION, max_steps=max_substeps))
+    last = path.result if path.result is not None else start
+    if path.reached:
+        return last
+    status = Status.MAX_ITERATIONS if last.status == Status.CONVERGED else last.status
+    return replace(last, converged=False, status=status,
+                   message=f"load continuation reached {path.t_reached:.3f} of the load: {last.message}")

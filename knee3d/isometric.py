@@ -17,7 +17,12 @@ dynamometer pad force P. Equations (15, Kim 1998 eq. 6):
 
 The pad pushes perpendicular to the shank in the sagittal plane at ``pad_distance_m`` below the
 knee origin along -y_T; P > 0 pushes the shank anteriorly (it resists flexion), P < 0 posteriorly.
-The Jacobian is exact and the solver is :func:`~knee3d.equilibrium.newton_solve`.
+The knee is a :class:`~knee3d.model.KneeModel` of eight elements (muscles, ligaments, tibiofemoral
+contact, patellofemoral facets, patellar ligament, patellar stabilizers, pad, gravity); the problem
+an :class:`~knee3d.problems.EquilibriumProblem` (free: every coordinate but the tibial flexion;
+balanced: all twelve generalized-force rows; multipliers lambda_m, lambda_l, T, P; equations the
+two complementarities and the ligament length), solved by :func:`~knee3d.problems.newton` with
+the exact Jacobian.
 
 Reported torque (what a dynamometer reports after its gravity correction): the knee's net moment
 about the flexion coordinate in the task direction, torque = s (tau_pad + tau_gravity) with
@@ -27,19 +32,23 @@ flexion axis corrected by the moment of the limb's weight at the same pose.
 
 from __future__ import annotations
 
-import copy
 import dataclasses
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
-import numba
 import numpy as np
 
-from .equilibrium import SEATED_GRAVITY, PassiveKnee, SolverOptions, newton_solve
-from .errors import ContactError, Knee3dError
-from .kinematics import FLEXION, NQ, point_jacobians_kernel, wrench_generalized_force, wrench_kernel
+from .elements import (FB_SMOOTHING_N, GAP_TOL_M, KAPPA_GAP, KAPPA_LENGTH, Gravity, Muscles,  # noqa: F401
+                       PadReaction, PatellarLigament, PatellofemoralFacets, PathBundles)
+from .elements import TibiofemoralContact as TibiofemoralContactElement
+from .equilibrium import SEATED_GRAVITY, PassiveKnee
+from .errors import ContactError, Knee3dError, WrapError
+from .kinematics import FLEXION, NQ
 from .ligaments import LigamentSet
+from .model import Accumulator, KneeData, KneeModel
 from .muscles import HillModel, MusclePaths, MuscleSolveError
 from .patellofemoral import PatellofemoralContact
+from .problems import EquilibriumProblem, SolverOptions, Solution, Status, newton
+from .problems import implicit_derivative as _implicit_derivative
 
 EXTENSORS = ("RF", "VMED", "VINT", "VLAT")
 FLEXORS = ("BFSH", "BFLH", "TEN", "MEM", "GASLAT", "GASMED", "GRA", "SAR")
@@ -47,10 +56,10 @@ FLEXORS = ("BFSH", "BFLH", "TEN", "MEM", "GASLAT", "GASMED", "GRA", "SAR")
 TASKS = ("extension", "flexion")
 Q_FREE = np.array([0, 1, 2, 4, 5, 6, 7, 8, 9, 10, 11])
 N_UNKNOWNS = 15
-KAPPA_GAP = 1e5  # N/m
-KAPPA_LENGTH = 1e5  # N/m
-FB_SMOOTHING_N = 1e-6
-GAP_TOL_M = 1e-9
+PATELLA_COORDINATES = ("patella_anterior", "patella_proximal", "patella_lateral", "patella_flexion",
+                       "patella_rotation", "patella_tilt")
+MOMENT_SCALE_M = {"tibia": 0.05, "patella": 0.02}  # lever arms turning moment residuals into newtons
+RECOVERABLE = (ContactError, MuscleSolveError, WrapError)
 
 
 @dataclass(frozen=True)
@@ -93,9 +102,10 @@ class IsometricState:
     generalized_force: np.ndarray  # (NQ,)
     tau_pad: np.ndarray
     tau_gravity: np.ndarray
+    evaluations: dict = field(default_factory=dict, repr=False)  # every element's evaluation, by name
 
 
-@dataclass
+@dataclass(frozen=True)
 class IsometricResult:
     task: IsometricTask
     flexion_rad: float
@@ -122,9 +132,10 @@ class IsometricResult:
 
 class IsometricKnee:
     """Tibia + patella + 12 ligaments + 2 TF contacts + 2 rigid PF contacts + patellar ligament +
-    13 muscles + pad; built once from the knee, muscle and patellofemoral parameters."""
+    13 muscles + pad; built once (constant) from the knee, muscle and patellofemoral parameters,
+    evaluated with a :class:`~knee3d.model.KneeData` (``create_data()``) holding the warm starts."""
 
-    def __init__(self, params, muscle_set, pf_geometry, pad_distance_m: float = 0.35):
+    def __init__(self, params, muscle_set, pf_geometry, pad_distance_m: float = 0.35, _paths=None):
         if not 0.1 <= pad_distance_m <= 0.6:
             raise Knee3dError(f"pad distance must lie in [0.1, 0.6] m below the knee, got {pad_distance_m}")
         self.params = params
@@ -132,7 +143,7 @@ class IsometricKnee:
         self.pf_geometry = pf_geometry
         self.passive = PassiveKnee(params)
         self.kinematics = self.passive.kinematics
-        self.paths = MusclePaths(muscle_set)
+        self.paths = MusclePaths(muscle_set) if _paths is None else _paths[0]
         self.hill = HillModel(muscle_set)
         self.muscle_names = tuple(self.paths.names)
         self.pf = PatellofemoralContact(pf_geometry)
@@ -150,45 +161,55 @@ class IsometricKnee:
         self.pad_point_body = np.array([0.0, -pad_distance_m, 0.0])
         self.pad_distance_m = pad_distance_m
         self.gravity = SEATED_GRAVITY
-        self._com_body = np.asarray(params.shank.com_m, float)
-        self._f_grav = params.shank.mass_kg * self.gravity
-        self._ext = np.array([n in EXTENSORS for n in self.muscle_names])
-        self._flex = np.array([n in FLEXORS for n in self.muscle_names])
+        self.extensors = np.array([n in EXTENSORS for n in self.muscle_names])
+        self.flexors = np.array([n in FLEXORS for n in self.muscle_names])
         # the muscles of neither group (TFL) on their own, for a role that depends on the angle only
-        self._neither = ~(self._ext | self._flex)
-        self._neither_paths = MusclePaths(dataclasses.replace(
-            muscle_set, muscles=tuple(m for m, o in zip(muscle_set.muscles, self._neither) if o)))
-        self.scale = np.ones(N_UNKNOWNS)
-        self.scale[3:6] = 1 / 0.05  # tibial moments -> N
-        self.scale[9:12] = 1 / 0.02  # patellar moments -> N
+        self.neither = ~(self.extensors | self.flexors)
+        self._neither_paths = _paths[1] if _paths is not None else MusclePaths(dataclasses.replace(
+            muscle_set, muscles=tuple(m for m, o in zip(muscle_set.muscles, self.neither) if o)))
+        self.model = KneeModel(self.kinematics, [
+            Muscles("muscles", self.paths, self.hill, EXTENSORS),
+            PathBundles("ligaments", self.passive.ligaments),
+            TibiofemoralContactElement("tibiofemoral_contact", self.passive.contact),
+            PatellofemoralFacets("patellofemoral_contact", self.pf),
+            PatellarLigament("patellar_ligament", self.tuberosity, self.apex, self.pl_length),
+            PathBundles("patellar_stabilizers", self.stabilizers, prefix="pfl"),
+            PadReaction("pad", self.pad_point_body),
+            Gravity("gravity", self.kinematics, "tibia", self.gravity),
+        ], name="isometric knee")
+        self.free_coordinates = tuple(n for n in self.model.coordinate_names if n != "tibia_flexion")
+        self.scale = self.problem(0.0, np.zeros(len(self.muscle_names))).merit_scale
+
+    def create_data(self) -> KneeData:
+        return self.model.create_data()
 
     def with_muscles(self, muscle_set) -> "IsometricKnee":
         """The same knee with other muscle parameters (forces, slack lengths, fibre lengths): paths,
-        which depend only on the attachment and wrap geometry, are shared, not rebuilt."""
+        which depend only on the attachment and wrap geometry, are shared, not rebuilt (a new model;
+        this one is unchanged)."""
         if muscle_set.names != self.muscle_set.names:
             raise Knee3dError(f"with_muscles needs the same muscles {self.muscle_set.names}, got {muscle_set.names}")
-        new = copy.copy(self)
-        new.muscle_set = muscle_set
-        new.hill = HillModel(muscle_set)
-        return new
+        return IsometricKnee(self.params, muscle_set, self.pf_geometry, self.pad_distance_m,
+                             _paths=(self.paths, self._neither_paths))
 
-    def _path_sets(self):
-        return (self.paths, self.passive.ligaments.paths, self.stabilizers.paths)
+    def problem(self, flexion_rad: float, activation) -> EquilibriumProblem:
+        """The isometric equilibrium at ``flexion_rad`` with the muscles at ``activation``."""
+        return EquilibriumProblem(self.model, self.free_coordinates, {"tibia_flexion": float(flexion_rad)},
+                                  balanced=self.model.coordinate_names,
+                                  inputs={"activation": np.asarray(activation, float), "gravity": self.gravity},
+                                  moment_scale_m=MOMENT_SCALE_M, recoverable=RECOVERABLE,
+                                  name=f"isometric equilibrium at {np.degrees(flexion_rad):.2f} deg")
 
-    def warm_state(self):
-        """A copy of the inner solvers' warm starts (wrap paths of muscles, ligaments and stabilizers,
-        patellofemoral and tibiofemoral contact points), which start from their last solution."""
-        return ([copy.deepcopy(p._warm) for p in self._path_sets()],
-                [None if w is None else w.copy() for w in self.pf._warm],
-                [None if w is None else w.copy() for w in self.passive.contact._warm])
-
-    def set_warm_state(self, state) -> None:
-        """Restore warm starts taken by :meth:`warm_state` (results then do not depend on what was solved before)."""
-        paths, pf, tf = state
-        for p, w in zip(self._path_sets(), paths):
-            p._warm = copy.deepcopy(w)
-        self.pf._warm = [None if w is None else w.copy() for w in pf]
-        self.passive.contact._warm = [None if w is None else w.copy() for w in tf]
+    @staticmethod
+    def unloaded_problem(problem: EquilibriumProblem, z) -> EquilibriumProblem:
+        """``problem`` with the patella unloaded: its pose held at that of ``z``, its facet forces and
+        the patellar-ligament tension at 0, its six equations and the three constraint equations
+        dropped: the tibia's six equations in its five coordinates and the pad force."""
+        fixed = {n: float(v) for n, v in zip(PATELLA_COORDINATES, np.asarray(z)[5:11])}
+        fixed.update(pf_medial_N=0.0, pf_lateral_N=0.0, patellar_ligament_N=0.0)
+        return problem.reduce(fixed, ("patella_force", "patella_moment", "pf_medial_complementarity",
+                                      "pf_lateral_complementarity", "patellar_ligament_length"),
+                              name=f"{problem.name}, patella unloaded")
 
     # ------------------------------------------------------------------------------------------
     def activation(self, task: IsometricTask, moment_arms_flexion: np.ndarray) -> np.ndarray:
@@ -196,10 +217,9 @@ class IsometricKnee:
         model's ``minimum_activation``. Muscles of neither
         fixed group (TFL) count as agonists where their flexion moment arm (-dL/dphi) points in
         the task's direction at the start pose."""
-        ago = self._ext if task.name == "extension" else self._flex
-        other = ~(self._ext | self._flex)
+        ago = self.extensors if task.name == "extension" else self.flexors
         direction = -task.sign  # extension: negative flexion moment arm
-        ago = ago | (other & (np.sign(moment_arms_flexion) == direction))
+        ago = ago | (self.neither & (np.sign(moment_arms_flexion) == direction))
         # the muscle model's activation lower bound (lenhart2015.osim: 0.01) holds for passive muscles too
         return np.maximum(np.where(ago, 1.0, task.cocontraction), self.muscle_set.hill.minimum_activation)
 
@@ -211,9 +231,9 @@ class IsometricKnee:
         q = np.zeros(NQ)
         q[FLEXION] = flexion_rad
         ma = np.zeros(len(self.muscle_names))
-        if self._neither.any():
-            ev = self._neither_paths.evaluate(self.kinematics.compute(q), second_order=False)
-            ma[self._neither] = -ev.jacobian[:, FLEXION]
+        if self.neither.any():
+            ev = self._neither_paths.evaluate(self.kinematics.compute(q, derivatives=False), second_order=False)
+            ma[self.neither] = -ev.jacobian[:, FLEXION]
         return self.activation(task, ma)
 
     def q_from_z(self, z, flexion_rad) -> np.ndarray:
@@ -222,241 +242,55 @@ class IsometricKnee:
         q[FLEXION] = flexion_rad
         return q
 
-    def evaluate(self, z, flexion_rad, activation, derivatives=True, details=False):
-        """Residual (15,), its exact Jacobian (15, 15) and the state at unknowns ``z``; the force
-        elements' contributions are assembled by the compiled :func:`_isometric_assembly`."""
-        q = self.q_from_z(z, flexion_rad)
-        kin = self.kinematics.compute(q, derivatives)
-        tib, pat = kin.tibia, kin.patella
-        lig = self.passive.ligaments.evaluate(kin, derivatives)
-        con = self.passive.contact.evaluate(tib, derivatives, details)
-        stab = self.stabilizers.evaluate(kin, derivatives)
-        paths = self.paths.evaluate(kin, second_order=derivatives)
-        hill = self.hill.solve(paths.length, activation)
-        F = hill.tendon_force
-        pf = self.pf.evaluate(kin, derivatives)
-        if pf.dgap_dq is None:  # first derivative by the envelope theorem: -J^T [n; x x n]
-            Jp = pat.jacobian
-            dgap = -(pf.normals @ Jp[:3] + np.cross(pf.groove_points, pf.normals) @ Jp[3:])
-        else:
-            dgap = pf.dgap_dq
-        # every path element (muscles, ligaments, patellar stabilizers) in one set of arrays
-        T_all = np.concatenate([F, lig.tensions, stab.tensions])
-        dL_all = np.concatenate([paths.jacobian, lig.path.jacobian, stab.path.jacobian])
-        if derivatives:
-            dT_all = np.concatenate([hill.dforce_dlength, lig.dtension_dlength, stab.dtension_dlength])
-            d2L_all = np.concatenate([paths.hessian, lig.path.hessian, stab.path.hessian])
-            d = (con.dforces_dq, con.dpoints_dq, d2L_all, pf.d2gap_dq2, tib.jacobian_derivative,
-                 pat.jacobian_derivative)
-        else:
-            dT_all, d = np.zeros(T_all.size), _NO_DERIVATIVES
-        r, J, tau, x_pad, e_pad = _isometric_assembly(
-            np.asarray(z, float), tib.rotation, tib.translation, tib.jacobian, d[4], pat.rotation, pat.translation,
-            pat.jacobian, d[5], con.femur_points, con.forces_on_tibia, d[0], d[1], T_all, dT_all, dL_all, d[2],
-            pf.gap, dgap, d[3], self.tuberosity, self.apex, self.pad_point_body, self._com_body, self._f_grav,
-            self.pl_length, Q_FREE, derivatives)
-        state = None
-        if details:
-            tau_pad = self._pad_generalized(tib, x_pad, e_pad) * z[14]
-            com = tib.points_to_world(self._com_body[None])[0]
-            tau_grav, _ = wrench_generalized_force(tib, com[None], self._f_grav[None])
-            state = IsometricState(q, activation, kin, lig, con, pf, stab, paths.length, -paths.jacobian, F, hill,
-                                   np.array(z[11:13], float), float(z[13]), float(z[14]), x_pad, e_pad, tau, tau_pad,
-                                   tau_grav)
-        return r, (J if derivatives else None), state
+    def evaluate(self, z, flexion_rad, activation, derivatives=True, details=False, data: KneeData | None = None):
+        """Residual (15,), its exact Jacobian (15, 15) and (with ``details``) the state at unknowns
+        ``z``, from every element of the model (``problem(...).evaluate``)."""
+        data = self.create_data() if data is None else data
+        ev = self.problem(flexion_rad, activation).evaluate(data, z, derivatives)
+        return ev.r, ev.J, (self.state(ev) if details else None)
 
-    def evaluate_tibia_only(self, z, flexion_rad, activation):
+    def state(self, ev) -> IsometricState:
+        """The named state of an evaluation (contact details filled in)."""
+        e = ev.evaluations
+        mus, pad, grav = e["muscles"], e["pad"], e["gravity"]
+        lam = ev.multipliers
+        m = self.model
+        pf_force = lam[m.multipliers("patellofemoral_contact")].copy()
+        T = float(lam[m.multipliers("patellar_ligament")][0])
+        return IsometricState(ev.q, mus.activation, ev.kin, e["ligaments"],
+                              self.passive.contact.with_details(e["tibiofemoral_contact"]),
+                              e["patellofemoral_contact"].contact, e["patellar_stabilizers"], mus.lengths,
+                              mus.moment_arms, mus.forces, mus.hill, pf_force, T, pad.force_N, pad.point,
+                              pad.direction, ev.acc.tau.copy(), pad.force_N * pad.unit_generalized_force,
+                              grav.generalized_force, e)
+
+    def evaluate_tibia_only(self, z, flexion_rad, activation, data: KneeData | None = None):
         """The 6 tibial equations with an unloaded patella (T = lambda = 0) and their Jacobian
         (6, 15); muscles act on the tibia through their tibial attachments only."""
-        r, J, st = self.evaluate(z, flexion_rad, activation)
+        r, J, st = self.evaluate(z, flexion_rad, activation, data=data)
         return r[:6], J[:6], st
 
-    def torque(self, z, flexion_rad, task: "IsometricTask") -> float:
+    def torque(self, z, flexion_rad, task: "IsometricTask", data: KneeData | None = None) -> float:
         """Dynamometer torque at unknowns ``z``: s (P g_pad + g_gravity)[flexion] (module docstring)."""
-        kin = self.kinematics.compute(self.q_from_z(z, flexion_rad), False)
-        tib = kin.tibia
-        y_t = tib.rotation[:, 1]
-        w = np.array([y_t[1], -y_t[0], 0.0])
-        e_pad = w / np.sqrt(w @ w)
-        x_pad = tib.points_to_world(self.pad_point_body[None])[0]
-        com = tib.points_to_world(np.asarray(self.params.shank.com_m, float)[None])[0]
-        g_pad = self._pad_generalized(tib, x_pad, e_pad)
-        g_grav, _ = wrench_generalized_force(tib, com[None], (self.params.shank.mass_kg * self.gravity)[None])
-        return float(task.sign * (z[14] * g_pad[FLEXION] + g_grav[FLEXION]))
+        data = self.create_data() if data is None else data
+        q = self.q_from_z(z, flexion_rad)
+        kin = self.kinematics.compute(q, False, data=data.pin)
+        inputs = {"gravity": self.gravity}
+        acc = Accumulator(NQ, len(self.model.multiplier_names), len(self.model.equations))
+        m = self.model.multipliers("pad")
+        pad = self.model.element("pad").add_constraint(kin, np.asarray(z[14:15], float), inputs, None, acc, m.start, 0,
+                                                       False)
+        grav = self.model.element("gravity").add(kin, inputs, None, acc, False)
+        return float(task.sign * (z[14] * pad.unit_generalized_force[FLEXION] + grav.generalized_force[FLEXION]))
 
     @staticmethod
-    def _pad_generalized(tib, x_pad, e_pad):
-        t, _ = wrench_generalized_force(tib, x_pad[None], e_pad[None])
-        return t
+    def torque_of(state: IsometricState, task: "IsometricTask") -> float:
+        """The dynamometer torque of a state (no evaluation)."""
+        return float(task.sign * (state.tau_pad[FLEXION] + state.tau_gravity[FLEXION]))
 
     # ------------------------------------------------------------------------------------------
     def converged(self, r, opts: SolverOptions) -> bool:
-        ok = (np.all(np.abs(r[[0, 1, 2, 6, 7, 8]]) <= opts.force_tol_N)
-              and np.all(np.abs(r[[3, 4, 5, 9, 10, 11]]) <= opts.moment_tol_Nm)
-              and abs(r[14]) / KAPPA_LENGTH <= GAP_TOL_M)
-        if not ok:
-            return False
-        # complementarity within tolerance: |FB| in N <-> gap of active facets <= 1e-9 m
-        return bool(np.all(np.abs(r[12:14]) <= KAPPA_GAP * GAP_TOL_M))
-
-    @staticmethod
-    def limit(dz, opts: SolverOptions):
-        trans = np.abs(dz[[0, 1, 2, 5, 6, 7]]).max() / opts.max_translation_step_m
-        rot = np.abs(dz[[3, 4, 8, 9, 10]]).max() / opts.max_rotation_step_rad
-        worst = max(trans, rot)
-        return dz / worst if worst > 1.0 else dz
-
-
-_jit = numba.njit(cache=True, error_model="numpy", nogil=True)
-_NO_DERIVATIVES = (np.zeros((1, 3, NQ)),) * 2 + (np.zeros((1, NQ, NQ)), np.zeros((2, NQ, NQ)),
-                                                  np.zeros((6, NQ, NQ)), np.zeros((6, NQ, NQ)))
-
-
-@_jit
-def _isometric_assembly(z, Rt, tt, Jt, dJt, Rp, tp, Jp, dJp, con_x, con_f, con_df, con_dx, F, dF, dL, d2L, gap,
-                        dgap, d2gap, tuberosity, apex, pad_body, com_body, f_grav, pl_length, q_free, derivatives):
-    """Residual (15,) and Jacobian (15, 15) of IsometricKnee.evaluate from its force elements
-    (the equations of the module docstring in one compiled pass); also the pad point and direction.
-    Path elements (muscles, ligaments, patellar stabilizers): tensions F, dF/dL, dL/dq, d2L/dq2;
-    point forces on the tibia: the tibiofemoral contacts, gravity, the pad, the patellar ligament."""
-    nq = Jt.shape[1]
-    lam0, lam1, T, P = z[11], z[12], z[13], z[14]
-    xt = np.empty((1, 3))
-    xa = np.empty((1, 3))
-    x_pad = np.empty(3)
-    com = np.empty(3)
-    for a in range(3):
-        xt[0, a] = (tuberosity[0] * Rt[a, 0] + tuberosity[1] * Rt[a, 1] + tuberosity[2] * Rt[a, 2]) + tt[a]
-        xa[0, a] = (apex[0] * Rp[a, 0] + apex[1] * Rp[a, 1] + apex[2] * Rp[a, 2]) + tp[a]
-        x_pad[a] = (pad_body[0] * Rt[a, 0] + pad_body[1] * Rt[a, 1] + pad_body[2] * Rt[a, 2]) + tt[a]
-        com[a] = (com_body[0] * Rt[a, 0] + com_body[1] * Rt[a, 1] + com_body[2] * Rt[a, 2]) + tt[a]
-    # patellar ligament (inextensible): forces -T u on the tibia, +T u on the patella
-    d = (xt[0, 0] - xa[0, 0], xt[0, 1] - xa[0, 1], xt[0, 2] - xa[0, 2])
-    L = np.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
-    u = np.array([d[0] / L, d[1] / L, d[2] / L])
-    dd = point_jacobians_kernel(xt, Jt)[0] - point_jacobians_kernel(xa, Jp)[0]  # (3, nq)
-    grad_c = np.empty(nq)
-    du = np.empty((3, nq))
-    for k in range(nq):
-        grad_c[k] = u[0] * dd[0, k] + u[1] * dd[1, k] + u[2] * dd[2, k]
-        for a in range(3):
-            s = 0.0
-            for b in range(3):
-                s += ((1.0 if a == b else 0.0) - u[a] * u[b]) * dd[b, k]
-            du[a, k] = s / L
-    # pad: perpendicular to the shank in the sagittal plane (y_T x z_F)
-    y0, y1, y2 = Rt[0, 1], Rt[1, 1], Rt[2, 1]
-    w = (y1, -y0, 0.0)
-    nw = np.sqrt(w[0] * w[0] + w[1] * w[1])
-    e_pad = np.array([w[0] / nw, w[1] / nw, 0.0])
-    de = np.empty((3, nq))
-    for k in range(nq):
-        w0, w1, w2 = Jt[3, k], Jt[4, k], Jt[5, k]
-        dy0, dy1 = w1 * y2 - w2 * y1, w2 * y0 - w0 * y2
-        dw = (dy1, -dy0, 0.0)
-        for a in range(3):
-            s = 0.0
-            for b in range(3):
-                s += ((1.0 if a == b else 0.0) - e_pad[a] * e_pad[b]) * dw[b]
-            de[a, k] = s / nw
-    # tibia: every point force in one wrench
-    nc = con_x.shape[0]
-    mT = nc + 3
-    x_T = np.empty((mT, 3))
-    f_T = np.empty((mT, 3))
-    for i in range(nc):
-        for a in range(3):
-            x_T[i, a], f_T[i, a] = con_x[i, a], con_f[i, a]
-    for a in range(3):
-        x_T[mT - 3, a], x_T[mT - 2, a], x_T[mT - 1, a] = com[a], x_pad[a], xt[0, a]
-        f_T[mT - 3, a], f_T[mT - 2, a], f_T[mT - 1, a] = f_grav[a], P * e_pad[a], -T * u[a]
-    x_P = np.empty((1, 3))
-    f_P = np.empty((1, 3))
-    for a in range(3):
-        x_P[0, a] = xa[0, a]
-        f_P[0, a] = T * u[a]
-    zero3 = np.zeros(3)
-    zero3n = np.zeros((3, nq))
-    if derivatives:
-        df_T = np.zeros((mT, 3, nq))
-        for a in range(3):
-            for k in range(nq):
-                for i in range(nc):
-                    df_T[i, a, k] = con_df[i, a, k]
-            for k in range(nq):
-                df_T[mT - 2, a, k] = P * de[a, k]
-                df_T[mT - 1, a, k] = -T * du[a, k]
-        dx_T = point_jacobians_kernel(x_T, Jt)
-        df_P = np.empty((1, 3, nq))
-        for a in range(3):
-            for k in range(nq):
-                for i in range(nc):
-                    dx_T[i, a, k] = con_dx[i, a, k]
-            for k in range(nq):
-                df_P[0, a, k] = T * du[a, k]
-        dx_P = point_jacobians_kernel(x_P, Jp)
-    else:
-        df_T = dx_T = df_P = dx_P = np.zeros((1, 3, nq))
-    tau_T, dtau_T = wrench_kernel(Jt, dJt, x_T, f_T, df_T, dx_T, zero3, zero3n, derivatives)
-    tau_P, dtau_P = wrench_kernel(Jp, dJp, x_P, f_P, df_P, dx_P, zero3, zero3n, derivatives)
-    nm = F.shape[0]
-    tau = np.empty(nq)
-    for k in range(nq):
-        tm = 0.0
-        for m in range(nm):
-            tm += -F[m] * dL[m, k]
-        tau[k] = ((tau_T[k] + tau_P[k]) + tm) + (lam0 * dgap[0, k] + lam1 * dgap[1, k])
-    r = np.empty(N_UNKNOWNS)
-    for k in range(nq):
-        r[k] = tau[k]
-    lam = (lam0, lam1)
-    a_fb = (KAPPA_GAP * gap[0], KAPPA_GAP * gap[1])
-    root = (np.sqrt(a_fb[0] ** 2 + lam0 ** 2 + 2 * FB_SMOOTHING_N ** 2),
-            np.sqrt(a_fb[1] ** 2 + lam1 ** 2 + 2 * FB_SMOOTHING_N ** 2))
-    r[12] = a_fb[0] + lam0 - root[0]
-    r[13] = a_fb[1] + lam1 - root[1]
-    r[14] = KAPPA_LENGTH * (L - pl_length)
-    Jac = np.zeros((N_UNKNOWNS, N_UNKNOWNS))
-    if derivatives:
-        for i in range(nq):
-            for jj in range(11):
-                j = q_free[jj]
-                s = dtau_T[i, j] + dtau_P[i, j]
-                t1 = 0.0
-                for m in range(nm):
-                    t1 += dF[m] * dL[m, i] * dL[m, j]
-                t2 = 0.0
-                for m in range(nm):
-                    t2 += F[m] * d2L[m, i, j]
-                s = ((s - t1) - t2) + (lam0 * d2gap[0, i, j] + lam1 * d2gap[1, i, j])
-                Jac[i, jj] = s
-            Jac[i, 11] = dgap[0, i]
-            Jac[i, 12] = dgap[1, i]
-        # generalized force of a unit tension (-u on the tibia at xt, +u on the patella at xa) and of the pad
-        mu_ = np.empty((1, 3))
-        for a in range(3):
-            mu_[0, a] = -u[a]
-        ta, _ = wrench_kernel(Jt, dJt, xt, mu_, df_T, dx_T, zero3, zero3n, False)
-        for a in range(3):
-            mu_[0, a] = u[a]
-        tb, _ = wrench_kernel(Jp, dJp, xa, mu_, df_T, dx_T, zero3, zero3n, False)
-        xp = np.empty((1, 3))
-        ep = np.empty((1, 3))
-        for a in range(3):
-            xp[0, a] = x_pad[a]
-            ep[0, a] = e_pad[a]
-        tpad, _ = wrench_kernel(Jt, dJt, xp, ep, df_T, dx_T, zero3, zero3n, False)
-        for i in range(nq):
-            Jac[i, 13] = ta[i] + tb[i]
-            Jac[i, 14] = tpad[i]
-        for c in range(2):
-            dphi_da = 1 - a_fb[c] / root[c]
-            for jj in range(11):
-                Jac[12 + c, jj] = (dphi_da * KAPPA_GAP) * dgap[c, q_free[jj]]
-            Jac[12 + c, 11 + c] = 1 - lam[c] / root[c]
-        for jj in range(11):
-            Jac[14, jj] = KAPPA_LENGTH * grad_c[q_free[jj]]
-    return r, Jac, tau, x_pad, e_pad
+        return self.problem(0.0, np.zeros(len(self.muscle_names))).converged(r, opts)
 
 
 SLACK_FORCE_N = 1e-6  # = the force tolerance: a quadriceps head below it is slack
@@ -474,7 +308,8 @@ def quadriceps_slack(knee, z, flexion_rad, activation, tol_N: float = SLACK_FORC
     with the patella seated in the groove (both facets touching, ligament at its length). The
     patellar/knee flexion ratios SEAT_FLEXION_RATIOS are tried in turn (an unloaded patella may rest
     at any admissible pose; the first one found is reported); where none is admissible, the patellar
-    pose of z itself is checked. q is the admissible configuration found (else the last one checked)."""
+    pose of z itself is checked. q is the admissible configuration found (else the last one checked).
+    Every check starts its inner solvers cold (it leaves no warm start behind)."""
     from .patellofemoral import seat_patella
     q_z = knee.q_from_z(z, flexion_rad)
     ratios = [float(x) for x in SEAT_FLEXION_RATIOS]
@@ -496,40 +331,16 @@ def _unloaded_at(knee, q, activation, tol_N):
     try:
         kin = knee.kinematics.compute(q, False)
         F = knee.hill.solve(knee.paths.evaluate(kin, second_order=False).length, activation).tendon_force
-    except (ContactError, MuscleSolveError):
+    except RECOVERABLE:
         return False
     xt = kin.tibia.points_to_world(knee.tuberosity[None])[0]
     xa = kin.patella.points_to_world(knee.apex[None])[0]
     not_stretched = np.linalg.norm(xt - xa) <= knee.pl_length + GAP_TOL_M
     stabilizers_slack = np.all(knee.stabilizers.evaluate(kin, False).tensions < tol_N)
-    return bool(np.all(F[knee._ext] < tol_N) and not_stretched and stabilizers_slack)
+    return bool(np.all(F[knee.extensors] < tol_N) and not_stretched and stabilizers_slack)
 
 
-UNLOADED_UNKNOWNS = np.array([0, 1, 2, 3, 4, 14])  # tibia (5) + pad: the unknowns of _solve_unloaded
-
-
-def _solve_unloaded(knee, task, flexion_rad, z, activation, options):
-    """Tibia + pad when the quadriceps are slack: the patella then carries no load (patellar
-    ligament, contacts and stabilizers at zero force) and acts on nothing, and statics leave its
-    pose undetermined. Solves the 6 tibial equations for the 5 tibial coordinates and the pad."""
-    idx = UNLOADED_UNKNOWNS
-    z = z.copy()
-    z[11:14] = 0.0
-
-    def fun(y):
-        w = z.copy()
-        w[idx] = y
-        r, J, st = knee.evaluate_tibia_only(w, flexion_rad, activation)
-        return r, J[:, idx], st
-
-    out = newton_solve(fun, z[idx], knee.scale[:6],
-                       lambda r: (np.all(np.abs(r[:3]) <= options.force_tol_N)
-                                  and np.all(np.abs(r[3:6]) <= options.moment_tol_Nm)),
-                       lambda dy: np.concatenate([knee.limit(np.concatenate([dy[:5], np.zeros(10)]), options)[:5],
-                                                  dy[5:]]),
-                       options, recoverable=(ContactError, MuscleSolveError))
-    z[idx] = out.z
-    return z, out
+UNLOADED_UNKNOWNS = np.array([0, 1, 2, 3, 4, 14])  # tibia (5) + pad: the unknowns of the unloaded problem
 
 
 def implicit_derivative(jacobian: np.ndarray, dresidual_dp: np.ndarray, patella_unloaded: bool) -> np.ndarray:
@@ -539,19 +350,20 @@ def implicit_derivative(jacobian: np.ndarray, dresidual_dp: np.ndarray, patella_
     dR = np.asarray(dresidual_dp, float)
     dz = np.zeros((N_UNKNOWNS,) + dR.shape[1:])
     if patella_unloaded:
-        dz[UNLOADED_UNKNOWNS] = -np.linalg.solve(jacobian[:6][:, UNLOADED_UNKNOWNS], dR[:6])
+        dz[UNLOADED_UNKNOWNS] = _implicit_derivative(jacobian[:6][:, UNLOADED_UNKNOWNS], dR[:6])
     else:
-        dz[:] = -np.linalg.solve(jacobian, dR)
+        dz[:] = _implicit_derivative(jacobian, dR)
     return dz
 
 
-def equilibrium_sensitivity(knee: IsometricKnee, result: "IsometricResult", dresidual_dp: np.ndarray) -> np.ndarray:
+def equilibrium_sensitivity(knee: IsometricKnee, result: "IsometricResult", dresidual_dp: np.ndarray,
+                            data: KneeData | None = None) -> np.ndarray:
     """dz/dp at a converged equilibrium (:func:`implicit_derivative` with the solver's exact Jacobian
     at the solution); ``dresidual_dp`` (15, n): partial derivatives of the residual at fixed z."""
     if not result.converged:
         raise Knee3dError(f"sensitivity needs a converged equilibrium (status {result.status!r} at "
                           f"{np.degrees(result.flexion_rad):.1f} deg)")
-    _, J, _ = knee.evaluate(result.z, result.flexion_rad, result.state.activation)
+    _, J, _ = knee.evaluate(result.z, result.flexion_rad, result.state.activation, data=data)
     return implicit_derivative(J, dresidual_dp, result.patella_unloaded)
 
 
@@ -559,82 +371,113 @@ def torque_gradient(knee: IsometricKnee, result: "IsometricResult", step_m: floa
     """d(torque)/dz (15,): exact in the pad force (the torque is linear in it), central differences
     (step ``step_m``, rad for rotations) in the five tibial coordinates; zero for the rest."""
     z, phi, task = result.z, result.flexion_rad, result.task
+    data = knee.create_data()
     g = np.zeros(N_UNKNOWNS)
     for i in range(5):
         zp, zm = z.copy(), z.copy()
         zp[i] += step_m
         zm[i] -= step_m
-        g[i] = (knee.torque(zp, phi, task) - knee.torque(zm, phi, task)) / (2 * step_m)
+        g[i] = (knee.torque(zp, phi, task, data) - knee.torque(zm, phi, task, data)) / (2 * step_m)
     z1 = z.copy()
     z1[14] = z[14] + 1.0
-    g[14] = knee.torque(z1, phi, task) - knee.torque(z, phi, task)
+    g[14] = knee.torque(z1, phi, task, data) - knee.torque(z, phi, task, data)
     return g
 
 
-def solve_isometric(knee: IsometricKnee, task: IsometricTask, flexion_rad: float, z0, activation=None,
-                    options: SolverOptions = SolverOptions()) -> IsometricResult:
-    """Newton solve of the isometric equilibrium at ``flexion_rad`` from ``z0`` (15 unknowns).
-
-    If the full solve fails because the patella is unloaded (the quadriceps are slack, as in
-    maximum flexion near extension: statics then cannot fix the patella's pose), the tibia and
-    pad are solved with the patella at a pose where every patellar force is exactly zero, and
-    the result says ``patella_unloaded=True``.
-    """
-    z0 = np.asarray(z0, float)
-    if activation is None:
-        activation = knee.task_activation(task, flexion_rad)
-    unloaded = False
-    # only quadriceps that are not agonists can be slack (passive: at most the activation lower bound)
-    passive_quads = bool(np.all(activation[knee._ext] <= knee.muscle_set.hill.minimum_activation))
-
-    def try_unloaded(z_start):
-        z_u, o = _solve_unloaded(knee, task, flexion_rad, z_start, activation, options)
-        if o.status != "converged":
-            return None
-        again = quadriceps_slack(knee, z_u, flexion_rad, activation)
-        if not again[0]:
-            return None
-        z_u[5:11] = again[1][6:12]  # reported at the seated pose
-        r = np.zeros(N_UNKNOWNS)
-        r[:6] = o.r
-        return type(o)(z_u, r, o.state, "converged", "converged (quadriceps slack: patella unloaded)", o.log,
-                       o.condition)
-
-    out = None
-    # the unloaded mode first only from an unloaded start (T = lambda = 0, as an unloaded solution
-    # leaves them); from a loaded start Newton first, the unloaded mode where it fails
-    if passive_quads and not np.any(z0[11:14]) and quadriceps_slack(knee, z0, flexion_rad, activation)[0]:
-        out = try_unloaded(z0)
-    if out is None:
-        out = newton_solve(lambda z: knee.evaluate(z, flexion_rad, activation), z0, knee.scale,
-                           lambda r: knee.converged(r, options), lambda dz: knee.limit(dz, options), options,
-                           recoverable=(ContactError, MuscleSolveError))
-        if out.status != "converged" and passive_quads:
-            alt = try_unloaded(z0)
-            out = alt if alt is not None else out
-    unloaded = out.message.startswith("converged (quadriceps slack")
-    r = out.r
-    state = None
-    torque = float("nan")
-    if out.state is not None or np.all(np.isfinite(r)):
-        try:
-            _, _, state = knee.evaluate(out.z, flexion_rad, activation, derivatives=False, details=True)
-            torque = knee.torque(out.z, flexion_rad, task)
-        except (ContactError, MuscleSolveError):
-            state = None
-    status = out.status
-    fin = np.isfinite(r)
-    res = IsometricResult(
-        task=task, flexion_rad=float(flexion_rad), z=out.z.copy(), q=knee.q_from_z(out.z, flexion_rad),
-        converged=status == "converged", status=status,
-        message=out.message if status == "converged" else
-        f"{out.message}; stopped after {len(out.log)} iterations at scaled residual "
-        f"{np.linalg.norm(knee.scale * r) if fin.all() else float('inf'):.3e}",
-        iterations=len(out.log), residual=r.copy(),
-        residual_norm=float(np.linalg.norm(knee.scale * r)) if fin.all() else float("inf"),
+def isometric_result(knee: IsometricKnee, task: IsometricTask, flexion_rad: float, z, r, status, message: str,
+                     log=(), condition: float = float("nan"), state: IsometricState | None = None,
+                     patella_unloaded: bool = False, iterations: int | None = None,
+                     converged: bool | None = None) -> IsometricResult:
+    """The one constructor of an :class:`IsometricResult` (residual blocks, norm, torque from the state);
+    ``converged`` defaults to ``status == "converged"``."""
+    r = np.asarray(r, float)
+    z = np.asarray(z, float)
+    fin = bool(np.all(np.isfinite(r)))
+    torque = IsometricKnee.torque_of(state, task) if state is not None else float("nan")
+    q = knee.q_from_z(z, flexion_rad) if np.all(np.isfinite(z)) else np.full(NQ, np.nan)
+    return IsometricResult(
+        task=task, flexion_rad=float(flexion_rad), z=z.copy(), q=q, converged=(status == Status.CONVERGED) if converged is None else converged,
+        status=status, message=message, iterations=len(log) if iterations is None else iterations, residual=r.copy(),
+        residual_norm=float(np.linalg.norm(knee.scale * r)) if fin else float("inf"),
         tibia_force_residual_N=float(np.abs(r[0:3]).max()), tibia_moment_residual_Nm=float(np.abs(r[3:6]).max()),
         patella_force_residual_N=float(np.abs(r[6:9]).max()),
         patella_moment_residual_Nm=float(np.abs(r[9:12]).max()),
         gap_residual_m=float(np.abs(r[12:14]).max() / KAPPA_GAP), length_residual_m=float(abs(r[14]) / KAPPA_LENGTH),
-        jacobian_condition=out.condition, torque_Nm=torque, log=out.log, state=state, patella_unloaded=unloaded)
-    return res
+        jacobian_condition=float(condition), torque_Nm=torque, log=tuple(log), state=state,
+        patella_unloaded=patella_unloaded)
+
+
+def failed_result(knee: IsometricKnee, task: IsometricTask, flexion_rad: float, z, message: str,
+                  status: Status = Status.START_FAILED) -> IsometricResult:
+    """A result for an angle where no solve could run (no start, or not tried)."""
+    return isometric_result(knee, task, flexion_rad, np.asarray(z, float), np.full(N_UNKNOWNS, np.nan), status,
+                            message)
+
+
+def solve_isometric(knee: IsometricKnee, task: IsometricTask, flexion_rad: float, z0, activation=None,
+                    options: SolverOptions = SolverOptions(), data: KneeData | None = None) -> IsometricResult:
+    """Newton solve of the isometric equilibrium at ``flexion_rad`` from ``z0`` (15 unknowns).
+
+    If the full solve fails because the patella is unloaded (the quadriceps are slack, as in
+    maximum flexion near extension: statics then cannot fix the patella's pose), the tibia and
+    pad are solved with the patella at a pose where every patellar force is exactly zero
+    (:meth:`IsometricKnee.unloaded_problem`), and the result says ``patella_unloaded=True``.
+    ``data``: the warm starts to use (default: a new ``knee.create_data()``).
+    """
+    data = knee.create_data() if data is None else data
+    z0 = np.asarray(z0, float)
+    if activation is None:
+        activation = knee.task_activation(task, flexion_rad)
+    problem = knee.problem(flexion_rad, activation)
+    # only quadriceps that are not agonists can be slack (passive: at most the activation lower bound)
+    passive_quads = bool(np.all(activation[knee.extensors] <= knee.muscle_set.hill.minimum_activation))
+
+    def try_unloaded(z_start):
+        reduced = knee.unloaded_problem(problem, z_start)
+        sol = newton(reduced, data, reduced.z_from(knee.q_from_z(z_start, flexion_rad), np.zeros(4)), options)
+        if not sol.converged:
+            return None
+        z_u = np.zeros(N_UNKNOWNS)
+        z_u[:5], z_u[14] = sol.z[:5], sol.z[5]
+        z_u[5:11] = z_start[5:11]
+        again = quadriceps_slack(knee, z_u, flexion_rad, activation)
+        if not again[0]:
+            return None
+        z_u[5:11] = again[1][6:12]  # reported at the seated pose
+        return sol, z_u
+
+    unloaded = None
+    # the unloaded mode first only from an unloaded start (T = lambda = 0, as an unloaded solution
+    # leaves them); from a loaded start Newton first, the unloaded mode where it fails
+    if passive_quads and not np.any(z0[11:14]) and quadriceps_slack(knee, z0, flexion_rad, activation)[0]:
+        unloaded = try_unloaded(z0)
+    sol = None
+    if unloaded is None:
+        sol = newton(problem, data, z0, options)
+        if not sol.converged and passive_quads:
+            unloaded = try_unloaded(z0)
+    if unloaded is not None:
+        red, z_u = unloaded
+        r = np.zeros(N_UNKNOWNS)
+        r[:6] = red.r
+        state = None
+        try:  # the state at the seated patellar pose
+            state = knee.state(problem.evaluate(data, z_u, derivatives=False))
+        except RECOVERABLE:
+            pass
+        return isometric_result(knee, task, flexion_rad, z_u, r, Status.CONVERGED,
+                                "converged (quadriceps slack: patella unloaded)", red.log, red.condition, state,
+                                patella_unloaded=True)
+    return _result_of(knee, task, flexion_rad, sol)
+
+
+def _result_of(knee, task, flexion_rad, sol: Solution) -> IsometricResult:
+    state = knee.state(sol.evaluation) if sol.evaluation is not None else None
+    message = sol.message if sol.converged else (
+        f"{sol.message}; stopped after {sol.iterations} iterations at scaled residual {sol.residual_norm():.3e}")
+    return isometric_result(knee, task, flexion_rad, sol.z, sol.r, sol.status, message, sol.log, sol.condition, state)
+
+
+def with_message(result: IsometricResult, message: str, **changes) -> IsometricResult:
+    """A copy of ``result`` with another message (and other fields changed)."""
+    return replace(result, message=message, **changes)

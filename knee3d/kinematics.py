@@ -23,6 +23,7 @@ which holds for any serial chain of 1-DOF joints expressed in the world frame.
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass
 
 import numba
@@ -85,19 +86,24 @@ class KinematicState:
 
 
 class KneeKinematics:
-    """Pinocchio model of femur (fixed), tibia and patella, built once.
+    """Pinocchio model of femur (fixed), tibia and patella, built once; constant after construction.
 
-    Parameters: shank+foot mass (kg) and centre of mass in T (m), and named attachment points
-    ``{name: (body, point_in_body_m)}`` that become Pinocchio operational frames.
+    Parameters: shank+foot mass (kg), centre of mass in T (m) and rotational inertia about it in T
+    (kg m^2, a 3 x 3 matrix or (Ixx, Iyy, Izz, Ixy, Ixz, Iyz); by default a sphere of radius 0.1 m
+    of that mass, used only where no inertia is given), and named attachment points
+    ``{name: (body, point_in_body_m)}`` that become Pinocchio operational frames. Bodies and
+    coordinates are found by name: ``body_columns("tibia")``, ``coordinate_names``.
     """
 
-    def __init__(self, shank_mass_kg: float, shank_com_m, frames: dict | None = None):
+    coordinate_names = COORDINATE_NAMES
+    body_names = BODIES
+
+    def __init__(self, shank_mass_kg: float, shank_com_m, frames: dict | None = None, shank_inertia_kg_m2=None):
         model = pin.Model()
         model.name = "knee3d"
         self.tibia_joint = model.addJoint(0, _clinical_joint(), pin.SE3.Identity(), "tibia")
         com = np.asarray(shank_com_m, dtype=float)
-        # the rotational inertia never enters a static equilibrium; a small sphere keeps pin happy
-        inertia = pin.Inertia(float(shank_mass_kg), com, np.eye(3) * 1e-3 * max(shank_mass_kg, 1e-6))
+        inertia = pin.Inertia(float(shank_mass_kg), com, _inertia_matrix(shank_mass_kg, shank_inertia_kg_m2))
         model.appendBodyToJoint(self.tibia_joint, inertia, pin.SE3.Identity())
         self.patella_joint = model.addJoint(0, _clinical_joint(), pin.SE3.Identity(), "patella")
         model.appendBodyToJoint(self.patella_joint, pin.Inertia.Zero(), pin.SE3.Identity())
@@ -109,19 +115,48 @@ class KneeKinematics:
                               pin.FrameType.OP_FRAME)
             self.frame_ids[name] = model.addFrame(frame)
         self.model = model
-        self.data = model.createData()
         self.shank_mass_kg = float(shank_mass_kg)
         self.shank_com_m = com
+        self._joints = {"tibia": self.tibia_joint, "patella": self.patella_joint}
+        self._scratch = threading.local()
+
+    def create_pin_data(self):
+        """Pinocchio's data for this model (one per thread: see :class:`knee3d.model.KneeData`)."""
+        return self.model.createData()
+
+    def _pin_data(self, data):
+        """``data`` or, without one, this thread's scratch data (it holds no state between calls:
+        every call overwrites it)."""
+        if data is not None:
+            return data
+        d = getattr(self._scratch, "data", None)
+        if d is None:
+            d = self._scratch.data = self.model.createData()
+        return d
+
+    @property
+    def data(self):
+        """This thread's scratch Pinocchio data (for callers that use pin directly)."""
+        return self._pin_data(None)
+
+    def body_columns(self, body: str) -> slice:
+        """The columns of q (and of the Jacobians) that move ``body`` (empty for the femur)."""
+        if body == "femur":
+            return slice(0, 0)
+        jid = self._joints[body]
+        lo = self.model.idx_qs[jid]
+        return slice(lo, lo + self.model.nqs[jid])
 
     @staticmethod
     def neutral() -> np.ndarray:
         return np.zeros(NQ)
 
-    def compute(self, q, derivatives: bool = True, patella: bool = True) -> KinematicState:
+    def compute(self, q, derivatives: bool = True, patella: bool = True, data=None) -> KinematicState:
         """Forward kinematics and world Jacobians (and their exact q-derivatives); with
-        ``patella=False`` the patella's Jacobian derivative is skipped (passive knee)."""
+        ``patella=False`` the patella's Jacobian derivative is skipped (passive knee). ``data``:
+        Pinocchio's data to write (default: this thread's scratch)."""
         q = np.asarray(q, dtype=float)
-        model, data = self.model, self.data
+        model, data = self.model, self._pin_data(data)
         pin.computeJointJacobians(model, data, q)  # also runs forward kinematics
         states = []
         for jid, cols in ((self.tibia_joint, TIBIA), (self.patella_joint, PATELLA)):
@@ -131,23 +166,40 @@ class KneeKinematics:
             states.append(BodyState(M.rotation.copy(), M.translation.copy(), J, dJ))
         return KinematicState(q.copy(), *states)
 
-    def frame_position(self, q, name: str) -> np.ndarray:
-        pin.forwardKinematics(self.model, self.data, np.asarray(q, float))
-        return pin.updateFramePlacement(self.model, self.data, self.frame_ids[name]).translation.copy()
+    def frame_position(self, q, name: str, data=None) -> np.ndarray:
+        data = self._pin_data(data)
+        pin.forwardKinematics(self.model, data, np.asarray(q, float))
+        return pin.updateFramePlacement(self.model, data, self.frame_ids[name]).translation.copy()
 
-    def frame_jacobian(self, q, name: str) -> np.ndarray:
+    def frame_jacobian(self, q, name: str, data=None) -> np.ndarray:
         """3 x NQ translational Jacobian of a named attachment frame (LOCAL_WORLD_ALIGNED)."""
-        J = pin.computeFrameJacobian(self.model, self.data, np.asarray(q, float), self.frame_ids[name],
+        J = pin.computeFrameJacobian(self.model, self._pin_data(data), np.asarray(q, float), self.frame_ids[name],
                                      pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)
         return J[:3].copy()
 
-    def gravity_generalized_force(self, q, gravity_m_s2) -> np.ndarray:
-        """Generalized force of gravity on the shank+foot via Pinocchio (tau = -g(q))."""
-        self.model.gravity = pin.Motion(np.asarray(gravity_m_s2, float), np.zeros(3))
-        try:
-            return -pin.computeGeneralizedGravity(self.model, self.data, np.asarray(q, float)).copy()
-        finally:
-            self.model.gravity = pin.Motion.Zero()
+    def body_mass(self, body: str) -> tuple[float, np.ndarray]:
+        """Mass (kg) and centre of mass in the body frame (m) of ``body``, from the Pinocchio model."""
+        inertia = self.model.inertias[self._joints[body]]
+        return float(inertia.mass), np.array(inertia.lever)
+
+    def gravity_generalized_force(self, q, gravity_m_s2, data=None) -> np.ndarray:
+        """Generalized force of gravity on every body via Pinocchio (tau = -g(q)), with the
+        model's gravity set to ``gravity_m_s2`` on a copy of the model (the model is constant)."""
+        model = self.model.copy()
+        model.gravity = pin.Motion(np.asarray(gravity_m_s2, float), np.zeros(3))
+        return -pin.computeGeneralizedGravity(model, model.createData(), np.asarray(q, float)).copy()
+
+
+def _inertia_matrix(mass_kg, inertia) -> np.ndarray:
+    """3 x 3 rotational inertia about the centre of mass from a matrix or (Ixx, Iyy, Izz, Ixy, Ixz, Iyz);
+    without one, a uniform sphere of radius 0.1 m (2/5 m r^2)."""
+    if inertia is None:
+        return np.eye(3) * 0.4 * max(float(mass_kg), 1e-6) * 0.1**2
+    a = np.asarray(inertia, float)
+    if a.shape == (6,):
+        xx, yy, zz, xy, xz, yz = a
+        a = np.array([[xx, xy, xz], [xy, yy, yz], [xz, yz, zz]])
+    return a
 
 
 def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -272,6 +272,21 @@ class QuadricStack:
         self._adjH = _adjugate3(self._H)
         self._detH = np.linalg.det(self._H)
 
+    @property
+    def hessians(self) -> np.ndarray:
+        """(c, 3, 3) constant Hessians H = 2A."""
+        return self._H
+
+    @property
+    def hessian_adjugates(self) -> np.ndarray:
+        """(c, 3, 3) adj(H), for the Gaussian curvature g^T adj(H) g / |g|^4."""
+        return self._adjH
+
+    @property
+    def hessian_determinants(self) -> np.ndarray:
+        """(c,) det(H)."""
+        return self._detH
+
     def __len__(self):
         return len(self.surfaces)
 

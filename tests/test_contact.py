@@ -183,8 +183,7 @@ def test_newton_point_matches_ellipsoid_closed_form_from_any_start(knee, rng):
         n = np.array([0.0, 1.0, 0.0]) + rng.normal(size=3) * 0.4
         n /= np.linalg.norm(n)
         normals = np.array([n, n])
-        contact._warm = [None, None]
-        x, mu, _ = contact.find_contact_points(normals)
+        x, mu, _ = contact.find_contact_points(normals)  # cold (no workspace)
         for i, comp in enumerate(contact.names):
             c = np.array(knee.params.condyles[comp].center_m)
             a = np.array(knee.params.condyles[comp].semi_axes_m)
@@ -193,8 +192,10 @@ def test_newton_point_matches_ellipsoid_closed_form_from_any_start(knee, rng):
             expect = c - Ainv @ n / np.sqrt(n @ Ainv @ n)
             np.testing.assert_allclose(x[i], expect, atol=1e-12)
         # a warm start from elsewhere on the surface converges to the same point
-        contact._warm = [x[0] + 0.004, x[1] - 0.004]
-        x2, _, _ = contact.find_contact_points(normals)
+        ws = contact.workspace()
+        ws.set(0, x[0] + 0.004)
+        ws.set(1, x[1] - 0.004)
+        x2, _, _ = contact.find_contact_points(normals, workspace=ws)
         np.testing.assert_allclose(x2, x, atol=1e-12)
 
 

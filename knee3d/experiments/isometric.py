@@ -1,9 +1,10 @@
 """Isometric torque-angle sweeps: maximum isometric knee extension and flexion.
 
-Continuation: at the first angle the agonists' activation is raised in steps (from 5 % to 100 %)
-from a start with the tibia at its passive equilibrium and the patella at Lenhart's default pose
-(rotated with the knee); along the sweep each angle starts from a secant prediction through the
-two previous solutions, with the angle step halved (down to 1/16 of it) when a solve fails.
+Continuation (:func:`knee3d.problems.continuation`): at the first angle the agonists' activation
+is raised in steps (``ACTIVATION_CONTINUATION``: from 2 % to 100 %) from a start with the tibia at
+its passive equilibrium and the patella seated on the groove; along the sweep each angle starts
+from a secant prediction through the two previous solutions, with the angle step halved (down to
+1/8 of it, ``ANGLE_CONTINUATION``) when a solve fails.
 Where both fail, the antagonist homotopy is tried: the equilibrium with the antagonists at a small
 activation (0.05, which loads a slack quadriceps in the flexion task), followed down to the task's own
 activation; only that final equilibrium counts. A failed angle is reported as such (its row says
@@ -12,19 +13,21 @@ activation; only that final equilibrium counts. A failed angle is reported as su
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Callable
 
 import numpy as np
 
 from ..equilibrium import FREE, SolverOptions, TibialLoad, solve_equilibrium
-from ..isometric import IsometricKnee, IsometricResult, IsometricTask, solve_isometric
+from ..isometric import (RECOVERABLE, IsometricKnee, IsometricResult, IsometricTask, failed_result,
+                         solve_isometric)
+from ..model import KneeData
 from ..patellofemoral import seat_patella
-from ..errors import ContactError
-from ..muscles import MuscleSolveError
+from ..problems import ContinuationRules, Status, continuation
 from .passive import check_flexion_angles
 
 ACTIVATION_STEPS = (0.02, 0.05, 0.1, 0.2, 0.35, 0.55, 0.8, 1.0)
+ACTIVATION_CONTINUATION = ContinuationRules(schedule=ACTIVATION_STEPS, predictor="last")
 MAX_FLEXION_DEG = 100.0
 
 
@@ -43,7 +46,7 @@ def _start(knee: IsometricKnee, task: IsometricTask, flexion_rad: float) -> np.n
     """Tibia at its passive equilibrium (20 N preload); patella seated kinematically on the groove
     (both facets touching, patellar ligament at its length, patellar flexion 0.7 of the knee's,
     lateral tilt 0.1 rad); guesses for the forces."""
-    passive = solve_equilibrium(knee.passive, flexion_rad, TibialLoad(compression_N=20.0))
+    passive = solve_equilibrium(knee.passive, flexion_rad, TibialLoad(compression_N=20.0))  # (its own data)
     x_t = passive.q[FREE] if passive.converged else knee.passive.seated_guess(flexion_rad)
     q = knee.passive.q_from_free(x_t, flexion_rad)
     q[11] = SEAT_TILT_RAD
@@ -59,12 +62,12 @@ def _start(knee: IsometricKnee, task: IsometricTask, flexion_rad: float) -> np.n
 
 
 
-def _force_guess(knee, z, flexion_rad, activation):
+def _force_guess(knee, z, flexion_rad, activation, data):
     """Contact, ligament and pad forces that best balance tibia and patella at the pose of ``z``
     (the residual is linear in them): scaled linear least squares, lambda and T kept >= 0."""
     z = z.copy()
     z[11:15] = 0.0
-    r, J, _ = knee.evaluate(z, flexion_rad, activation)
+    r, J, _ = knee.evaluate(z, flexion_rad, activation, data=data)
     S = knee.scale[:12]
     x, *_ = np.linalg.lstsq(S[:, None] * J[:12, 11:15], -S * r[:12], rcond=None)
     x[:3] = np.maximum(x[:3], 1.0)
@@ -72,19 +75,15 @@ def _force_guess(knee, z, flexion_rad, activation):
     return z
 
 
-def _failed(task, flexion_rad, z, message) -> IsometricResult:
-    nan = float("nan")
-    return IsometricResult(task, float(flexion_rad), z, np.full(12, nan), False, "start_failed", message, 0,
-                           np.full(15, nan), nan, nan, nan, nan, nan, nan, nan, nan, nan)
-
-
 def solve_first_angle(knee: IsometricKnee, task: IsometricTask, flexion_rad: float,
-                      options: SolverOptions = SolverOptions(), homotopy: bool = True) -> IsometricResult:
+                      options: SolverOptions = SolverOptions(), homotopy: bool = True,
+                      data: KneeData | None = None) -> IsometricResult:
     """The first angle of a sweep: activation continuation from a passive start; where that fails,
     the antagonist homotopy (:func:`antagonist_homotopy`)."""
-    res = _activation_continuation(knee, task, flexion_rad, options)
+    data = knee.create_data() if data is None else data
+    res = _activation_continuation(knee, task, flexion_rad, options, data)
     if not res.converged and homotopy:
-        alt = antagonist_homotopy(knee, task, flexion_rad, options)
+        alt = antagonist_homotopy(knee, task, flexion_rad, options, data)
         if alt is not None:
             return alt
     return res
@@ -96,48 +95,54 @@ ANTAGONIST_HOMOTOPY = (0.05, 0.02, 0.01, 0.005, 0.002, 0.001, 5e-4, 2e-4, 1e-4, 
 
 
 def antagonist_homotopy(knee: IsometricKnee, task: IsometricTask, flexion_rad: float,
-                        options: SolverOptions = SolverOptions()):
+                        options: SolverOptions = SolverOptions(), data: KneeData | None = None):
     """Solve with the antagonists at a small activation eps, then follow eps down to the task's
-    co-contraction (each solve warm-started from the last) and solve there. Only the final
-    equilibrium, at the task's own activation, is returned (None if any step fails): the
-    intermediate states only start the next solve (eps stays above the muscles' activation lower
-    bound, the final solve is at max(co-contraction, that bound)). Helps where passive antagonists are near slack
-    and the patella, held by a few newtons, is nearly singular."""
+    co-contraction (each solve warm-started from the last: a scheduled continuation) and solve
+    there. Only the final equilibrium, at the task's own activation, is returned (None if any step
+    fails): the intermediate states only start the next solve (eps stays above the muscles'
+    activation lower bound, the final solve is at max(co-contraction, that bound)). Helps where
+    passive antagonists are near slack and the patella, held by a few newtons, is nearly singular."""
+    data = knee.create_data() if data is None else data
     target = max(task.cocontraction, knee.muscle_set.hill.minimum_activation)
     steps = [eps for eps in ANTAGONIST_HOMOTOPY if eps > target]
     if not steps:
         return None
-    first = _activation_continuation(knee, IsometricTask(task.name, steps[0]), flexion_rad, options)
+    first = _activation_continuation(knee, IsometricTask(task.name, steps[0]), flexion_rad, options, data)
     if not first.converged:
         return None
     act = first.state.activation
     antagonists = act < 1.0
-    z = first.z
-    for eps in steps[1:] + [target]:
+
+    def solve(eps, z):
         t = task if eps == target else IsometricTask(task.name, eps)
-        res = solve_isometric(knee, t, flexion_rad, z, activation=np.where(antagonists, eps, act), options=options)
-        if not res.converged:
-            return None
-        z = res.z
-    res.message = f"{res.message} (reached by antagonist homotopy from activation {steps[0]})"
-    return res
+        return solve_isometric(knee, t, flexion_rad, z, activation=np.where(antagonists, eps, act), options=options,
+                               data=data)
+
+    path = continuation(solve, [(steps[0], first.z)], target,
+                        ContinuationRules(schedule=tuple(steps[1:]) + (target,), predictor="last"))
+    if not path.reached:
+        return None
+    res = path.result
+    return replace(res, message=f"{res.message} (reached by antagonist homotopy from activation {steps[0]})")
 
 
-def _activation_continuation(knee, task, flexion_rad, options):
+def _activation_continuation(knee, task, flexion_rad, options, data):
     try:
         z = _start(knee, task, flexion_rad)
         act = knee.task_activation(task, flexion_rad)
-    except (ContactError, MuscleSolveError) as exc:
-        return _failed(task, flexion_rad, np.full(15, np.nan), f"no start: {exc}")
-    res = None
-    for s in ACTIVATION_STEPS:
-        z = _force_guess(knee, z, flexion_rad, act * s)
-        res = solve_isometric(knee, task, flexion_rad, z, activation=act * s, options=options)
-        if not res.converged:
-            res.message = f"activation continuation stopped at {s:.2f} of full activation: {res.message}"
-            return res
-        z = res.z
-    return res
+    except RECOVERABLE as exc:
+        return failed_result(knee, task, flexion_rad, np.full(15, np.nan), f"no start: {exc}")
+
+    def solve(s, z):
+        return solve_isometric(knee, task, flexion_rad, _force_guess(knee, z, flexion_rad, act * s, data),
+                               activation=act * s, options=options, data=data)
+
+    path = continuation(solve, [(0.0, z)], 1.0, ACTIVATION_CONTINUATION)
+    if not path.reached:
+        res = path.result
+        return replace(res, message=f"activation continuation stopped at {path.t_failed:.2f} of full activation: "
+                                    f"{res.message}")
+    return path.result
 
 
 START_DEG = 45.0  # sweeps start mid-range, where both tasks load the patella, and continue outward
@@ -154,7 +159,8 @@ def isometric_sweep(knee: IsometricKnee, task: IsometricTask, flexion_deg, optio
         raise Knee3dError(f"isometric sweeps cover 0-{MAX_FLEXION_DEG:g} deg (the fitted patellar track); "
                           f"got {angles.max():g} deg")
     results = [None] * len(angles)
-    seed = solve_first_angle(knee, task, np.radians(start_deg), options)
+    data = knee.create_data()
+    seed = solve_first_angle(knee, task, np.radians(start_deg), options, data=data)
     up = [i for i in np.argsort(angles) if angles[i] >= start_deg]
     down = [i for i in np.argsort(angles)[::-1] if angles[i] < start_deg]
     for order in (up, down):
@@ -162,26 +168,17 @@ def isometric_sweep(knee: IsometricKnee, task: IsometricTask, flexion_deg, optio
         for i in order:
             rad = np.radians(angles[i])
             if not history:
-                res = solve_first_angle(knee, task, rad, options)
+                res = solve_first_angle(knee, task, rad, options, data=data)
             elif abs(rad - history[-1][0]) < 1e-12:
                 res = seed
             else:
-                res = _continue(knee, task, history, rad, options)
+                res = _continue(knee, task, history, rad, options, data=data)
             if res.converged:
                 history.append((rad, res.z.copy()))
             results[i] = res
             if progress:
                 progress(1)
     return IsometricSweep(task, angles, results, knee)
-
-
-def _predict(history, rad):
-    a1, z1 = history[-1]
-    if len(history) >= 2:
-        a0, z0 = history[-2]
-        if abs(a1 - a0) > 1e-12:
-            return z1 + (z1 - z0) * (rad - a1) / (a1 - a0)
-    return z1.copy()
 
 
 # A continuation step whose solution lands farther than this from its prediction has jumped to another
@@ -198,44 +195,41 @@ def jumped(z_new, z_predicted) -> bool:
     return bool(np.abs(d[:3]).max() > JUMP_TRANSLATION_M or np.abs(d[3:5]).max() > JUMP_ROTATION_RAD)
 
 
-def _continue(knee, task, history, rad, options, max_halvings=3):
-    """From the last converged angle to ``rad`` in steps that halve on failure (a solution that
-    jumps off its predicted branch, :func:`jumped`, is a failure)."""
-    local = list(history[-2:])
-    target = rad
-    step = target - local[-1][0]
-    res = None
-    halvings = 0
-    while True:
-        a = local[-1][0] + step
-        if (step > 0 and a > target) or (step < 0 and a < target):
-            a = target
-        z0 = _predict(local, a)
-        act = knee.task_activation(task, a)
-        res = solve_isometric(knee, task, a, z0, activation=act, options=options)
-        if not res.converged or jumped(res.z, z0):
-            res = solve_isometric(knee, task, a, local[-1][1], activation=act, options=options)
-        if res.converged and jumped(res.z, z0):
-            res.converged, res.status = False, "jumped"
-            res.message = (f"the solution left its branch: tibial pose {np.round(1e3 * (res.z[:3] - z0[:3]), 1)} mm, "
-                           f"{np.round(np.degrees(res.z[3:5] - z0[3:5]), 1)} deg from the prediction")
-        if not res.converged and halvings == max_halvings:
-            alt = antagonist_homotopy(knee, task, a, options)
-            res = alt if alt is not None else res
-        if res.converged:
-            local.append((a, res.z.copy()))
-            if abs(a - target) < 1e-12:
-                return res
-        else:
-            halvings += 1
-            if halvings > max_halvings:
-                if abs(a - target) > 1e-12:
-                    res.message = (f"continuation toward {np.degrees(target):.1f} deg stalled at "
-                                   f"{np.degrees(local[-1][0]):.2f} deg: {res.message}")
-                    res.flexion_rad = float(target)
-                    res.converged = False
-                return res
-            step *= 0.5
+# angle steps: the whole way to the next angle from a secant prediction (retried from the last
+# solution), halved at most three times; the antagonist homotopy before the last failure
+ANGLE_CONTINUATION = ContinuationRules(max_failures=3, predictor="secant", retry_from_last=True)
+
+
+def _continue(knee, task, history, rad, options, max_halvings=3, data: KneeData | None = None):
+    """From the last converged angle to ``rad`` (:data:`ANGLE_CONTINUATION`; a solution that jumps
+    off its predicted branch, :func:`jumped`, is a failure)."""
+    data = knee.create_data() if data is None else data
+
+    def solve(a, z0):
+        return solve_isometric(knee, task, a, z0, activation=knee.task_activation(task, a), options=options,
+                               data=data)
+
+    path = continuation(solve, list(history[-2:]), rad, replace(ANGLE_CONTINUATION, max_failures=max_halvings),
+                        accept=lambda res, z_pred: not jumped(res.z, z_pred),
+                        fallback=lambda a: antagonist_homotopy(knee, task, a, options, data))
+    res = path.result
+    if path.reached:
+        return res
+    if res.converged:  # converged, but refused: it jumped off the branch it was predicted on
+        z_pred = _secant(path.history, path.t_failed)
+        res = replace(res, converged=False, status=Status.JUMPED,
+                      message=f"the solution left its branch: tibial pose {np.round(1e3 * (res.z[:3] - z_pred[:3]), 1)} "
+                              f"mm, {np.round(np.degrees(res.z[3:5] - z_pred[3:5]), 1)} deg from the prediction")
+    if abs(path.t_failed - rad) > 1e-12:
+        res = replace(res, flexion_rad=float(rad), converged=False,
+                      message=f"continuation toward {np.degrees(rad):.1f} deg stalled at "
+                              f"{np.degrees(path.t_reached):.2f} deg: {res.message}")
+    return res
+
+
+def _secant(history, t):
+    (t0, z0), (t1, z1) = (history[-2], history[-1]) if len(history) >= 2 else (history[-1], history[-1])
+    return z1 + (z1 - z0) * (t - t1) / (t1 - t0) if abs(t1 - t0) > 1e-15 else np.array(z1, float)
 
 
 def default_torque_targets_path():

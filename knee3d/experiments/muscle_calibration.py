@@ -30,6 +30,7 @@ The fitted muscles are checked at the end by fresh continuation sweeps.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import time
 from dataclasses import dataclass
@@ -39,10 +40,10 @@ import numpy as np
 
 from ..equilibrium import SolverOptions
 from ..errors import ContactError, Knee3dError
-from ..isometric import (EXTENSORS, IsometricKnee, IsometricTask, equilibrium_sensitivity, solve_isometric,
-                         torque_gradient)
+from ..isometric import (EXTENSORS, IsometricKnee, IsometricTask, equilibrium_sensitivity, failed_result,
+                         solve_isometric, torque_gradient)
 from ..muscles import HillModel, MuscleSolveError
-from .isometric import _failed, isometric_sweep, jumped
+from .isometric import isometric_sweep, jumped
 
 FORCE_GROUPS = {"extensors": EXTENSORS,
                 "flexors": ("BFSH", "BFLH", "TEN", "MEM", "GASLAT", "GASMED", "GRA", "SAR", "TFL")}
@@ -127,19 +128,15 @@ def hill_parameter_derivatives(hill: HillModel, muscle_set, lengths, activation,
     solution (each muscle depends only on its own F0, l_Ts). NaN rows: slack units."""
     names = muscle_set.names
     groups = [(_group_matrix(FORCE_GROUPS, names), "F0"), (_group_matrix(SLACK_GROUPS, names), "lts")]
-    base = {"F0": hill.F0.copy(), "lts": hill.lts.copy()}
     cols = []
-    try:
-        for G, attr in groups:
-            d = np.zeros(len(names))
-            for sgn in (1.0, -1.0):
-                setattr(hill, attr, base[attr] * (1 + sgn * rel_step))
-                d += sgn * getattr(hill.solve(lengths, activation), quantity)
-                setattr(hill, attr, base[attr])
-            d /= 2 * rel_step
-            cols += [d * g for g in G]  # muscles of group g respond to its scale
-    finally:
-        hill.F0, hill.lts = base["F0"], base["lts"]
+    for G, attr in groups:
+        d = np.zeros(len(names))
+        for sgn in (1.0, -1.0):
+            trial = copy.copy(hill)  # a perturbation is a copy: the knee's Hill model is never changed
+            setattr(trial, attr, getattr(hill, attr) * (1 + sgn * rel_step))
+            d += sgn * getattr(trial.solve(lengths, activation), quantity)
+        d /= 2 * rel_step
+        cols += [d * g for g in G]  # muscles of group g respond to its scale
     return np.array(cols).T
 
 
@@ -227,7 +224,7 @@ class TorqueModel:
                 for r in prev:
                     res.append(self._warm(knee, t, r))
                     if not res[-1].converged and not cold_fallback:  # the trial is rejected anyway
-                        res += [_failed(t, p.flexion_rad, p.z, "not tried: an earlier angle failed")
+                        res += [failed_result(knee, t, p.flexion_rad, p.z, "not tried: an earlier angle failed")
                                 for p in prev[len(res):]]
                         break
                 if cold_fallback and not all(r.converged for r in res):
@@ -244,9 +241,9 @@ class TorqueModel:
             res = solve_isometric(knee, task, prev.flexion_rad, prev.z, activation=prev.state.activation,
                                   options=self.options)
         except (ContactError, MuscleSolveError) as exc:
-            return _failed(task, prev.flexion_rad, prev.z, str(exc))
+            return failed_result(knee, task, prev.flexion_rad, prev.z, str(exc))
         if res.converged and jumped(res.z, prev.z):  # another branch: let the continuation sweep decide
-            return _failed(task, prev.flexion_rad, prev.z, "warm start jumped to another branch")
+            return failed_result(knee, task, prev.flexion_rad, prev.z, "warm start jumped to another branch")
         return res
 
     def accept(self, trial):

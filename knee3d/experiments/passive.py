@@ -24,6 +24,8 @@ import numpy as np
 from ..equilibrium import (FREE, SEATED_GRAVITY, EquilibriumResult, PassiveKnee, SolverOptions, TibialLoad,
                            solve_equilibrium, solve_with_continuation)
 from ..errors import Knee3dError
+from ..model import KneeData
+from ..problems import ContinuationRules, continuation
 
 MIN_FLEXION_DEG = 0.0
 MAX_FLEXION_DEG = 120.0
@@ -99,25 +101,28 @@ class PassiveSweep:
     knee: PassiveKnee | None = field(default=None, repr=False)
 
 
-def _continuation_start(knee, angle_rad, x, last_angle_rad, conditions, opts, max_gap_deg=10.0):
-    """Walk from the last converged angle to ``angle_rad`` in steps <= ``max_gap_deg``."""
+def _continuation_start(knee, angle_rad, x, last_angle_rad, conditions, opts, max_gap_deg=10.0, data=None):
+    """Walk from the last converged angle to ``angle_rad`` in steps <= ``max_gap_deg`` (a scheduled
+    continuation; where a step fails, the last converged pose is the start)."""
     if x is None:
         return None
     gap = np.degrees(abs(angle_rad - last_angle_rad))
     n = int(np.ceil(gap / max_gap_deg))
-    for a in np.linspace(last_angle_rad, angle_rad, n + 1)[1:-1]:
-        r = solve_equilibrium(knee, a, conditions.base_load(), x, conditions.gravity_vector, opts)
-        if not r.converged:
-            return x
-        x = r.q[FREE]
-    return x
+    schedule = tuple(np.linspace(last_angle_rad, angle_rad, n + 1)[1:-1])
+    if not schedule:
+        return x
+    path = continuation(lambda a, y: solve_equilibrium(knee, a, conditions.base_load(), y, conditions.gravity_vector,
+                                                       opts, data=data),
+                        [(last_angle_rad, x)], angle_rad, ContinuationRules(schedule=schedule, predictor="last"))
+    return path.last_z
 
 
 def passive_path(knee: PassiveKnee, flexion_deg, conditions: PassiveConditions = PassiveConditions(),
                  options: SolverOptions = SolverOptions(), progress: Callable | None = None,
-                 load: TibialLoad = TibialLoad()) -> PassiveSweep:
+                 load: TibialLoad = TibialLoad(), data: KneeData | None = None) -> PassiveSweep:
     """Equilibria under the preload (plus ``load``) at each angle, by continuation from 0 deg."""
     angles = check_flexion_angles(flexion_deg)
+    data = knee.create_data() if data is None else data
     results = []
     x, last = None, 0.0
     total = conditions.base_load() + load
@@ -125,11 +130,12 @@ def passive_path(knee: PassiveKnee, flexion_deg, conditions: PassiveConditions =
         rad = np.radians(a)
         if x is None and a > 10.0:
             # build a start by continuation from full extension
-            r0 = solve_equilibrium(knee, 0.0, conditions.base_load(), None, conditions.gravity_vector, options)
+            r0 = solve_equilibrium(knee, 0.0, conditions.base_load(), None, conditions.gravity_vector, options,
+                                   data=data)
             if r0.converged:
                 x, last = r0.q[FREE], 0.0
-        x = _continuation_start(knee, rad, x, last, conditions, options)
-        res = solve_with_continuation(knee, rad, total, x, conditions.gravity_vector, options)
+        x = _continuation_start(knee, rad, x, last, conditions, options, data=data)
+        res = solve_with_continuation(knee, rad, total, x, conditions.gravity_vector, options, data=data)
         if res.converged:
             x, last = res.q[FREE], rad
         results.append(res)
@@ -159,8 +165,9 @@ def laxity(knee: PassiveKnee, test: str, load: float, flexion_deg, conditions: P
         raise Knee3dError(f"laxity load must be a finite magnitude >= 0 (its direction comes from the test), got {load}")
     spec = LAXITY_TESTS[test]
     angles = check_flexion_angles(flexion_deg)
+    data = knee.create_data()
     if unloaded is None:
-        unloaded = passive_path(knee, angles, conditions, options)
+        unloaded = passive_path(knee, angles, conditions, options, data=data)
     extra = TibialLoad(**{spec.load_field: spec.sign * load})
     disp = np.full(len(angles), np.nan)
     loaded = []
@@ -171,7 +178,7 @@ def laxity(knee: PassiveKnee, test: str, load: float, flexion_deg, conditions: P
                 progress(1)
             continue
         res = solve_with_continuation(knee, np.radians(a), conditions.base_load() + extra, u.q[FREE],
-                                      conditions.gravity_vector, options)
+                                      conditions.gravity_vector, options, data=data)
         loaded.append(res)
         if res.converged:
             disp[i] = displacement(spec, res, u)

@@ -33,8 +33,8 @@ import numpy as np
 from ...equilibrium import SolverOptions
 from ...isometric import IsometricTask, implicit_derivative, solve_isometric
 from ..columns import isometric_columns
-from .model import ModelParameters, set_warm_state
-from .solve import UNLOADED_UNKNOWNS, NominalSolution, patella_pose_dependent, row_at
+from .model import ModelParameters
+from .solve import UNLOADED_UNKNOWNS, NominalSolution, nominal_data, patella_pose_dependent, row_at
 from .space import ParameterSpace
 
 DEFAULT_REL_STEP = 1e-4
@@ -95,8 +95,7 @@ def local_sensitivities(model: ModelParameters, space: ParameterSpace, nominal: 
     n_eval = 0
     for i, a in enumerate(nominal.angles_deg):
         phi = math.radians(a)
-        set_warm_state(knee0, nominal.warm[i])
-        _, J, _ = knee0.evaluate(nominal.z[i], phi, nominal.activation[i])
+        _, J, _ = knee0.evaluate(nominal.z[i], phi, nominal.activation[i], data=nominal_data(knee0, nominal, i))
         n_eval += 1
         if nominal.unloaded[i]:
             cond = np.linalg.cond(knee0.scale[:6, None] * J[:6][:, UNLOADED_UNKNOWNS])
@@ -119,8 +118,8 @@ def local_sensitivities(model: ModelParameters, space: ParameterSpace, nominal: 
             z, act = nominal.z[i], nominal.activation[i]
             R, ys = [], []
             for k in (kp, km):
-                set_warm_state(k, nominal.warm[i])
-                r, row = row_at(k, task, phi, z, act, bool(nominal.unloaded[i]), with_residual=True)
+                r, row = row_at(k, task, phi, z, act, bool(nominal.unloaded[i]), with_residual=True,
+                                data=nominal_data(k, nominal, i))
                 R.append(r)
                 ys.append(_vector(row, columns))
             n_eval += 2
@@ -130,8 +129,8 @@ def local_sensitivities(model: ModelParameters, space: ParameterSpace, nominal: 
                 v = implicit_derivative(jac[i], (R[0] - R[1]) / (2 * h), bool(nominal.unloaded[i]))
                 ys = []
                 for k, s in ((kp, 1.0), (km, -1.0)):
-                    set_warm_state(k, nominal.warm[i])
-                    ys.append(_vector(row_at(k, task, phi, z + s * h * v, act, bool(nominal.unloaded[i])), columns))
+                    ys.append(_vector(row_at(k, task, phi, z + s * h * v, act, bool(nominal.unloaded[i]),
+                                             data=nominal_data(k, nominal, i)), columns))
                 n_eval += 2
             # else: the parameter does not enter the equations here (e.g. a slack bundle's stiffness),
             # dz*/dx = 0 exactly and the rows at z* are already the answer
@@ -159,8 +158,8 @@ def fd_sensitivities(model: ModelParameters, space: ParameterSpace, nominal: Nom
             phi = math.radians(a)
             ys = []
             for k in (kp, km):
-                set_warm_state(k, nominal.warm[i])
-                res = solve_isometric(k, task, phi, nominal.z[i], activation=nominal.activation[i], options=options)
+                res = solve_isometric(k, task, phi, nominal.z[i], activation=nominal.activation[i], options=options,
+                                      data=nominal_data(k, nominal, i))
                 iterations += res.iterations
                 if not res.converged:
                     status[i] = f"re-solve failed for {space.parameters[j].name}: {res.message}"

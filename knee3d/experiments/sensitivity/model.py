@@ -211,20 +211,3 @@ def _pf_with(pf: PatellofemoralGeometry, path: str, value) -> PatellofemoralGeom
         stabs[i] = dataclasses.replace(stabs[i], **{fld: v})
         return dataclasses.replace(pf, stabilizers=tuple(stabs))
     return dataclasses.replace(pf, patellar_ligament=dataclasses.replace(pf.patellar_ligament, **{fld: v}))
-
-
-# ----------------------------------------------------------------------------------------------
-# warm starts
-#
-# The knee's inner solvers (tibiofemoral and patellofemoral contact points, ellipsoid wrap paths)
-# start from their last solution. A study resets them to the nominal solution's state before every
-# solve, so that a sample's result does not depend on what the process solved before (serial and
-# distributed runs then agree to the last bit) and a freshly built knee skips its ~40 ms cold start.
-
-def warm_state(knee: IsometricKnee):
-    """A copy of the inner solvers' warm starts (:meth:`IsometricKnee.warm_state`)."""
-    return knee.warm_state()
-
-
-def set_warm_state(knee: IsometricKnee, state) -> None:
-    knee.set_warm_state(state)

@@ -21,12 +21,14 @@ import numpy as np
 
 from ...equilibrium import SolverOptions
 from ...errors import Knee3dError, ParameterError
-from ...isometric import (FLEXION, KAPPA_GAP, KAPPA_LENGTH, UNLOADED_UNKNOWNS, IsometricKnee, IsometricResult,
-                          IsometricTask, solve_isometric)
+from ...isometric import (UNLOADED_UNKNOWNS, IsometricKnee, IsometricTask, isometric_result, solve_isometric,
+                          with_message)
+from ...model import KneeData
 from ...muscles import MuscleSolveError
+from ...problems import ContinuationRules, Status, continuation
 from ..columns import isometric_columns
 from ..isometric import isometric_sweep
-from .model import ModelParameters, set_warm_state, warm_state
+from .model import ModelParameters
 
 QUADRICEPS = ("RF", "VMED", "VINT", "VLAT")
 SOLVERS = ("newton", "hybr")
@@ -83,8 +85,9 @@ def nominal_solution(model: ModelParameters, task: str, angles_deg, progress=Non
     unloaded = np.array([bool(r.patella_unloaded) for r in sweep.results])
     warm = []
     for i, a in enumerate(angles):
-        knee.evaluate(z[i], math.radians(a), act[i], derivatives=False)  # inner solvers at z
-        warm.append(warm_state(knee))
+        data = knee.create_data()
+        knee.evaluate(z[i], math.radians(a), act[i], derivatives=False, data=data)  # inner solvers at z
+        warm.append(data.snapshot())
     rows = [isometric_columns(knee, r) for r in sweep.results]
     columns = list(rows[0])
     for r in rows[1:]:
@@ -92,27 +95,23 @@ def nominal_solution(model: ModelParameters, task: str, angles_deg, progress=Non
     return NominalSolution(task, angles, z, act, unloaded, warm, rows, columns)
 
 
+def nominal_data(knee: IsometricKnee, nominal: "NominalSolution", i: int) -> KneeData:
+    """A data for ``knee`` with the inner solvers' warm starts of the nominal solution at angle i
+    (a sample's result is then a function of its parameters only)."""
+    data = knee.create_data()
+    data.restore(nominal.warm[i])
+    return data
+
+
 def row_at(knee: IsometricKnee, task: IsometricTask, flexion_rad: float, z, activation, unloaded=False,
-           status="fixed_z", with_residual=False):
+           status="fixed_z", with_residual=False, data: KneeData | None = None):
     """The sweep row of the state at unknowns z (not solved: the residual is whatever it is);
     with ``with_residual`` also the residual (15,)."""
-    r, _, st = knee.evaluate(z, flexion_rad, activation, derivatives=False, details=True)
-    torque = float(task.sign * (st.tau_pad[FLEXION] + st.tau_gravity[FLEXION]))
-    res = _result(knee, task, flexion_rad, z, r, True, status, "", 0, torque, st, unloaded)
+    r, _, st = knee.evaluate(z, flexion_rad, activation, derivatives=False, details=True, data=data)
+    res = isometric_result(knee, task, flexion_rad, z, r, status, "", state=st, patella_unloaded=unloaded,
+                           iterations=0, converged=True)
     row = isometric_columns(knee, res)
     return (r, row) if with_residual else row
-
-
-def _result(knee, task, flexion_rad, z, r, converged, status, message, iterations, torque, state, unloaded):
-    fin = bool(np.all(np.isfinite(r)))
-    return IsometricResult(
-        task=task, flexion_rad=float(flexion_rad), z=np.array(z, float), q=knee.q_from_z(z, flexion_rad),
-        converged=converged, status=status, message=message, iterations=iterations, residual=r,
-        residual_norm=float(np.linalg.norm(knee.scale * r)) if fin else float("inf"),
-        tibia_force_residual_N=float(np.abs(r[0:3]).max()), tibia_moment_residual_Nm=float(np.abs(r[3:6]).max()),
-        patella_force_residual_N=float(np.abs(r[6:9]).max()), patella_moment_residual_Nm=float(np.abs(r[9:12]).max()),
-        gap_residual_m=float(np.abs(r[12:14]).max() / KAPPA_GAP), length_residual_m=float(abs(r[14]) / KAPPA_LENGTH),
-        jacobian_condition=float("nan"), torque_Nm=torque, state=state, patella_unloaded=unloaded)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -129,34 +128,39 @@ class StudyContext:
     options: SolverOptions = SolverOptions()
 
 
+# parameter continuation: half of the way first, halved on failure down to 1/64 of it
+PARAMETER_CONTINUATION = ContinuationRules(first_step=0.5, min_step=MIN_CONTINUATION_STEP, max_failures=None,
+                                           predictor="last")
+
+
 def _solve_newton(knee, values, ctx, i):
     """Direct solve from the nominal solution, then parameter continuation. Returns
     (knee, result, note)."""
     nom = ctx.nominal
     task = IsometricTask(nom.task)
     phi = math.radians(nom.angles_deg[i])
-    set_warm_state(knee, nom.warm[i])
-    res = solve_isometric(knee, task, phi, nom.z[i], activation=nom.activation[i], options=ctx.options)
+    res = solve_isometric(knee, task, phi, nom.z[i], activation=nom.activation[i], options=ctx.options,
+                          data=nominal_data(knee, nom, i))
     if res.converged:
         return knee, res, "direct"
-    first = res
     base = {p: ctx.model.get_value(p) for p in values}
-    t, z, warm, step, steps = 0.0, nom.z[i], nom.warm[i], 0.5, 0
-    while step >= MIN_CONTINUATION_STEP:
-        t_try = min(1.0, t + step)
-        k = ctx.model.with_values({p: base[p] + t_try * (v - base[p]) for p, v in values.items()}).build()
-        set_warm_state(k, warm)
-        r = solve_isometric(k, task, phi, z, activation=nom.activation[i], options=ctx.options)
-        steps += 1
+    warm = {"snapshot": nom.warm[i]}
+    knees = {}
+
+    def solve(t, z):
+        k = knees[t] = ctx.model.with_values({p: base[p] + t * (v - base[p]) for p, v in values.items()}).build()
+        data = k.create_data()
+        data.restore(warm["snapshot"])
+        r = solve_isometric(k, task, phi, z, activation=nom.activation[i], options=ctx.options, data=data)
         if r.converged:
-            t, z, warm = t_try, r.z, warm_state(k)
-            if t_try == 1.0:
-                return k, r, f"parameter continuation ({steps} steps)"
-        else:
-            step *= 0.5
-    first.message = (f"direct solve failed ({first.message}); parameter continuation from the nominal values "
-                     f"stalled at {t:.3f} of the way")
-    return knee, first, "failed"
+            warm["snapshot"] = data.snapshot()
+        return r
+
+    path = continuation(solve, [(0.0, nom.z[i])], 1.0, PARAMETER_CONTINUATION)
+    if path.reached:
+        return knees[1.0], path.result, f"parameter continuation ({path.solves} steps)"
+    return knee, with_message(res, f"direct solve failed ({res.message}); parameter continuation from the nominal "
+                                   f"values stalled at {path.t_reached:.3f} of the way"), "failed"
 
 
 def _solve_hybr(knee, values, ctx, i):
@@ -167,7 +171,7 @@ def _solve_hybr(knee, values, ctx, i):
     task = IsometricTask(nom.task)
     phi = math.radians(nom.angles_deg[i])
     act = nom.activation[i]
-    set_warm_state(knee, nom.warm[i])
+    data = nominal_data(knee, nom, i)
     unloaded = bool(nom.unloaded[i])
     z0 = nom.z[i].copy()
     idx = UNLOADED_UNKNOWNS if unloaded else np.arange(15)
@@ -177,21 +181,21 @@ def _solve_hybr(knee, values, ctx, i):
     def f(y):
         z = z0.copy()
         z[idx] = y
-        return scale * knee.evaluate(z, phi, act, derivatives=False)[0][:n_eq]
+        return scale * knee.evaluate(z, phi, act, derivatives=False, data=data)[0][:n_eq]
 
     sol = root(f, z0[idx], method="hybr", options={"xtol": 1e-12})
     z = z0.copy()
     z[idx] = sol.x
-    r, _, st = knee.evaluate(z, phi, act, derivatives=False, details=True)
+    r, _, st = knee.evaluate(z, phi, act, derivatives=False, details=True, data=data)
     if unloaded:
         r = np.concatenate([r[:6], np.zeros(9)])
         opts = ctx.options
         ok = bool(np.all(np.abs(r[:3]) <= opts.force_tol_N) and np.all(np.abs(r[3:6]) <= opts.moment_tol_Nm))
     else:
         ok = knee.converged(r, ctx.options)
-    torque = float(task.sign * (st.tau_pad[FLEXION] + st.tau_gravity[FLEXION]))
-    res = _result(knee, task, phi, z, r, ok, "converged" if ok else "hybr_failed",
-                  "hybr" if ok else f"hybr: {sol.message}", int(sol.nfev), torque, st, unloaded)
+    res = isometric_result(knee, task, phi, z, r, Status.CONVERGED if ok else "hybr_failed",
+                           "hybr" if ok else f"hybr: {sol.message}", state=st, patella_unloaded=unloaded,
+                           iterations=int(sol.nfev))
     return knee, res, "hybr"
 
 

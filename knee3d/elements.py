@@ -1,0 +1,464 @@
+"""The knee's force elements on the contract of ``knee3d.model``: each adds its generalized force
+and its exact q-derivative into the accumulator, from its own compiled kernel.
+
+Force elements: :class:`PathBundles` (ligament bundles and the patellar stabilizers: path x
+Blankevoort law), :class:`Muscles` (path x Hill, activation an input), :class:`TibiofemoralContact`
+(elastic layer), :class:`Gravity` (weight and centre of mass from the Pinocchio model),
+:class:`TibialRigLoad` (an in vitro rig's force and moments on the tibia). Constraint elements:
+:class:`PatellofemoralFacets` (rigid facets, complementarity), :class:`PatellarLigament`
+(inextensible), :class:`PadReaction` (the dynamometer pad: a multiplier without an equation,
+paired with the prescribed flexion).
+
+Generalized forces follow ``knee3d.kinematics``: a path of length L(q) under tension T gives
+tau = -T dL/dq and d tau/dq = -(dT/dL) dL dL^T - T d2L/dq2; point forces f_i at world points x_i
+on one body give tau = J^T [sum f; sum x x f] (:func:`~knee3d.kinematics.wrench_kernel`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numba
+import numpy as np
+
+from .contact import TibiofemoralContact as _ContactGeometry
+from .kinematics import FLEXION, KinematicState, cross, point_jacobians_kernel, wrench_kernel
+from .ligaments import LigamentSet
+from .model import Accumulator, ConstraintElement, Equation, ForceElement
+from .muscles import HillModel, MusclePaths
+from .patellofemoral import PatellofemoralContact
+
+_jit = numba.njit(cache=True, error_model="numpy", nogil=True)
+
+KAPPA_GAP = 1e5  # N/m: units of the complementarity equation (a gap in m times kappa is in N)
+KAPPA_LENGTH = 1e5  # N/m: units of the inextensibility equation
+FB_SMOOTHING_N = 1e-6  # Fischer-Burmeister smoothing (shifts gap * lambda by mu^2)
+GAP_TOL_M = 1e-9  # a constraint holds when its geometric residual is below this
+
+
+@_jit
+def path_accumulate_kernel(T, dT, dL, d2L, tau, dtau, derivatives):
+    """tau -= sum_m T_m dL_m; dtau -= sum_m dT_m dL_m dL_m^T + T_m d2L_m (in place)."""
+    nm, nq = dL.shape
+    for k in range(nq):
+        s = 0.0
+        for m in range(nm):
+            s += T[m] * dL[m, k]
+        tau[k] -= s
+    if not derivatives:
+        return
+    for i in range(nq):
+        for j in range(nq):
+            s = 0.0
+            for m in range(nm):
+                s += dT[m] * dL[m, i] * dL[m, j] + T[m] * d2L[m, i, j]
+            dtau[i, j] -= s
+
+
+def _add_wrench(acc: Accumulator, body, x, f, df, dx, moment, dmoment, derivatives, scale=1.0):
+    tau, dtau = wrench_kernel(body.jacobian, body.jacobian_derivative if derivatives else _NO_DJ, x, f, df, dx,
+                              moment, dmoment, derivatives)
+    return tau, dtau
+
+
+_NO_DJ = np.zeros((6, 12, 12))
+_NO_D3 = np.zeros((1, 3, 12))
+_ZERO3 = np.zeros(3)
+_ZERO3N = np.zeros((3, 12))
+
+
+# ----------------------------------------------------------------------------------------------
+# force elements
+
+class PathBundles(ForceElement):
+    """Ligament bundles (or the patellar stabilizers) on their paths, Blankevoort (1991) law."""
+
+    def __init__(self, name: str, ligaments: LigamentSet, prefix: str = "lig"):
+        self.name = name
+        self.ligaments = ligaments
+        self.prefix = prefix
+
+    def workspace(self):
+        return self.ligaments.paths.workspace()
+
+    def add(self, kin, inputs, workspace, acc, derivatives):
+        ev = self.ligaments.evaluate(kin, derivatives, workspace=workspace)
+        p = ev.path
+        path_accumulate_kernel(ev.tensions, ev.dtension_dlength, p.jacobian,
+                               p.hessian if derivatives else _NO_D2L, acc.tau, acc.dtau_dq, derivatives)
+        return ev
+
+    def columns(self, ev) -> dict:
+        row = {}
+        for n, T, e in zip(self.ligaments.names, ev.tensions, ev.strains):
+            row[f"{self.prefix}_{n}_N"] = T
+            if self.prefix == "lig":
+                row[f"{self.prefix}_{n}_strain"] = e
+        return row
+
+
+_NO_D2L = np.zeros((1, 12, 12))
+
+
+@dataclass
+class MuscleEvaluation:
+    """Paths (lengths, dL/dq), the Hill solution and the activation of every muscle."""
+
+    path: object
+    hill: object
+    activation: np.ndarray
+
+    @property
+    def forces(self) -> np.ndarray:
+        return self.hill.tendon_force
+
+    @property
+    def lengths(self) -> np.ndarray:
+        return self.path.length
+
+    @property
+    def moment_arms(self) -> np.ndarray:
+        """(n, nq) r = -dL/dq."""
+        return -self.path.jacobian
+
+
+class Muscles(ForceElement):
+    """Musculotendon units: path x isometric Hill model at the input ``activation`` (n,)."""
+
+    inputs = ("activation",)
+
+    def __init__(self, name: str, paths: MusclePaths, hill: HillModel, extensors=()):
+        self.name = name
+        self.paths = paths
+        self.hill = hill
+        self.names = tuple(paths.names)
+        self._extensors = np.array([n in extensors for n in self.names])
+
+    def workspace(self):
+        return self.paths.workspace()
+
+    def add(self, kin, inputs, workspace, acc, derivatives):
+        p = self.paths.evaluate(kin, second_order=derivatives, workspace=workspace)
+        act = inputs["activation"]
+        h = self.hill.solve(p.length, act)
+        path_accumulate_kernel(h.tendon_force, h.dforce_dlength, p.jacobian, p.hessian if derivatives else _NO_D2L,
+                               acc.tau, acc.dtau_dq, derivatives)
+        return MuscleEvaluation(p, h, act)
+
+    def columns(self, ev) -> dict:
+        row = {f"mus_{n}_N": F for n, F in zip(self.names, ev.forces)}
+        row["quadriceps_N"] = float(ev.forces[self._extensors].sum())
+        for n, L, r, a in zip(self.names, ev.lengths, ev.moment_arms[:, FLEXION], ev.activation):
+            row[f"mus_{n}_length_mm"] = 1e3 * L
+            row[f"mus_{n}_flexion_moment_arm_mm"] = 1e3 * r
+            row[f"mus_{n}_activation"] = a
+        return row
+
+
+class TibiofemoralContact(ForceElement):
+    """The medial and lateral elastic-layer contacts (``knee3d.contact``): forces along the plateau
+    normals at the femoral contact points, which slide (exact dx/dq)."""
+
+    def __init__(self, name: str, contact: _ContactGeometry):
+        self.name = name
+        self.contact = contact
+
+    def workspace(self):
+        return self.contact.workspace()
+
+    def add(self, kin, inputs, workspace, acc, derivatives):
+        tib = kin.tibia
+        con = self.contact.evaluate(tib, derivatives, details=False, workspace=workspace)
+        if derivatives:
+            tau, dtau = wrench_kernel(tib.jacobian, tib.jacobian_derivative, con.femur_points, con.forces_on_tibia,
+                                      con.dforces_dq, con.dpoints_dq, _ZERO3, _ZERO3N, True)
+            acc.dtau_dq += dtau
+        else:
+            tau, _ = wrench_kernel(tib.jacobian, _NO_DJ, con.femur_points, con.forces_on_tibia, _NO_D3, _NO_D3,
+                                   _ZERO3, _ZERO3N, False)
+        acc.tau += tau
+        return con
+
+    def columns(self, con) -> dict:
+        if np.isnan(con.area).all():
+            con = self.contact.with_details(con)
+        row = {f"tf_{c}_N": con.force[i] for i, c in enumerate(self.contact.names)}
+        row["tf_total_N"] = float(con.force.sum())
+        for i, c in enumerate(self.contact.names):
+            row[f"tf_{c}_depth_mm"] = 1e3 * con.depth[i]
+            row[f"tf_{c}_depth_ratio"] = con.depth_ratio[i]
+            row[f"tf_{c}_area_mm2"] = 1e6 * con.area[i]
+            for axis, v in zip("xyz", con.femur_points[i]):
+                row[f"tf_{c}_point_{axis}_mm"] = 1e3 * v
+        return row
+
+
+@dataclass
+class PointForceEvaluation:
+    """A body's point force: where (world), how much (N), and its generalized force (nq,)."""
+
+    point: np.ndarray
+    force: np.ndarray
+    generalized_force: np.ndarray
+
+
+class Gravity(ForceElement):
+    """The weight of ``body`` at its centre of mass, both read from the Pinocchio model's inertia;
+    the gravity vector (m/s^2, femoral frame) is the input ``gravity`` (None: no gravity) or, without
+    that input, ``gravity_m_s2``."""
+
+    inputs = ("gravity",)
+
+    def __init__(self, name: str, kinematics, body: str = "tibia", gravity_m_s2=None):
+        self.name = name
+        self.body = body
+        self.mass_kg, self.com_body = kinematics.body_mass(body)
+        self.gravity_m_s2 = None if gravity_m_s2 is None else np.asarray(gravity_m_s2, float)
+
+    def add(self, kin, inputs, workspace, acc, derivatives):
+        g = inputs.get("gravity", self.gravity_m_s2)
+        if g is None:
+            return None
+        b = kin.body(self.body)
+        x = (b.rotation @ self.com_body + b.translation)[None]
+        f = (self.mass_kg * np.asarray(g, float))[None]
+        if derivatives:
+            tau, dtau = wrench_kernel(b.jacobian, b.jacobian_derivative, x, f, np.zeros((1, 3, acc.tau.size)),
+                                      point_jacobians_kernel(x, b.jacobian), _ZERO3, _ZERO3N, True)
+            acc.dtau_dq += dtau
+        else:
+            tau, _ = wrench_kernel(b.jacobian, _NO_DJ, x, f, _NO_D3, _NO_D3, _ZERO3, _ZERO3N, False)
+        acc.tau += tau
+        return PointForceEvaluation(x[0], f[0], tau)
+
+
+class TibialRigLoad(ForceElement):
+    """An in vitro rig's load on the tibia (input ``load``, a :class:`~knee3d.equilibrium.TibialLoad`)
+    at the tibial origin: anterior force along the floating axis e = Rz(-phi) x_F, compression along
+    the tibial long axis y_T, varus moment about e, internal moment about y_T."""
+
+    inputs = ("load",)
+
+    def __init__(self, name: str = "rig_load"):
+        self.name = name
+
+    def add(self, kin, inputs, workspace, acc, derivatives):
+        load = inputs.get("load")
+        if load is None:
+            return None
+        tib = kin.tibia
+        R, t, J = tib.rotation, tib.translation, tib.jacobian
+        nq = J.shape[1]
+        phi = kin.q[FLEXION]
+        e = np.array([np.cos(phi), -np.sin(phi), 0.0])
+        de = np.zeros((3, nq))
+        de[:, FLEXION] = (-np.sin(phi), -np.cos(phi), 0.0)
+        y = R[:, 1]
+        dy = cross(J[3:].T, y).T  # (3, nq)
+        f = (load.anterior_force_N * e + load.compression_N * y)[None]
+        moment = load.varus_moment_Nm * e + load.internal_moment_Nm * y
+        if derivatives:
+            df = (load.anterior_force_N * de + load.compression_N * dy)[None]
+            dmoment = load.varus_moment_Nm * de + load.internal_moment_Nm * dy
+            tau, dtau = wrench_kernel(J, tib.jacobian_derivative, t[None], f, df, point_jacobians_kernel(t[None], J),
+                                      moment, dmoment, True)
+            acc.dtau_dq += dtau
+        else:
+            tau, _ = wrench_kernel(J, _NO_DJ, t[None], f, _NO_D3, _NO_D3, moment, _ZERO3N, False)
+        acc.tau += tau
+        return PointForceEvaluation(t.copy(), f[0], tau)
+
+
+# ----------------------------------------------------------------------------------------------
+# constraint elements
+
+@_jit
+def _two_point_unit_kernel(Jt, dJt, Jp, dJp, xt, xa, derivatives):
+    """The patellar ligament's unit tension: u = (xt - xa)/L; forces -u on the tibia at xt and +u on
+    the patella at xa. Returns L, dL/dq, G (nq) and dG/dq (nq, nq)."""
+    nq = Jt.shape[1]
+    d0, d1, d2 = xt[0, 0] - xa[0, 0], xt[0, 1] - xa[0, 1], xt[0, 2] - xa[0, 2]
+    L = np.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+    u = np.array([d0 / L, d1 / L, d2 / L])
+    dxt = point_jacobians_kernel(xt, Jt)
+    dxa = point_jacobians_kernel(xa, Jp)
+    grad = np.empty(nq)
+    du = np.empty((3, nq))
+    for k in range(nq):
+        dd0, dd1, dd2 = dxt[0, 0, k] - dxa[0, 0, k], dxt[0, 1, k] - dxa[0, 1, k], dxt[0, 2, k] - dxa[0, 2, k]
+        grad[k] = u[0] * dd0 + u[1] * dd1 + u[2] * dd2
+        for a in range(3):
+            du[a, k] = ((dd0 if a == 0 else dd1 if a == 1 else dd2) - u[a] * grad[k]) / L
+    ft = np.empty((1, 3))
+    fp = np.empty((1, 3))
+    dft = np.empty((1, 3, nq))
+    dfp = np.empty((1, 3, nq))
+    for a in range(3):
+        ft[0, a] = -u[a]
+        fp[0, a] = u[a]
+        for k in range(nq):
+            dft[0, a, k] = -du[a, k]
+            dfp[0, a, k] = du[a, k]
+    zero3 = np.zeros(3)
+    zero3n = np.zeros((3, nq))
+    gt, dgt = wrench_kernel(Jt, dJt, xt, ft, dft, dxt, zero3, zero3n, derivatives)
+    gp, dgp = wrench_kernel(Jp, dJp, xa, fp, dfp, dxa, zero3, zero3n, derivatives)
+    return L, grad, gt + gp, dgt + dgp
+
+
+class PatellarLigament(ConstraintElement):
+    """Inextensible patellar ligament from the tibial tuberosity to the patellar apex, of length
+    ``length_m``: multiplier T (N, tension), equation kappa (|x_tuberosity - x_apex| - L) = 0
+    (kappa = KAPPA_LENGTH, so the residual is in N; holds when the length is within GAP_TOL_M)."""
+
+    multipliers = ("patellar_ligament_N",)
+    equations = (Equation("patellar_ligament_length", "N", KAPPA_LENGTH * GAP_TOL_M),)
+
+    def __init__(self, name: str, tuberosity_m, apex_m, length_m: float):
+        self.name = name
+        self.tuberosity = np.asarray(tuberosity_m, float)
+        self.apex = np.asarray(apex_m, float)
+        self.length_m = float(length_m)
+
+    def add_constraint(self, kin, multipliers, inputs, workspace, acc, m, e, derivatives):
+        tib, pat = kin.tibia, kin.patella
+        xt = (tib.rotation @ self.tuberosity + tib.translation)[None]
+        xa = (pat.rotation @ self.apex + pat.translation)[None]
+        dJt = tib.jacobian_derivative if derivatives else _NO_DJ
+        dJp = pat.jacobian_derivative if derivatives else _NO_DJ
+        L, grad, G, dG = _two_point_unit_kernel(tib.jacobian, dJt, pat.jacobian, dJp, xt, xa, derivatives)
+        T = multipliers[0]
+        acc.unit_force[:, m] = G
+        acc.tau += T * G
+        acc.constraint[e] = KAPPA_LENGTH * (L - self.length_m)
+        if derivatives:
+            acc.dtau_dq += T * dG
+            acc.dconstraint_dq[e] = KAPPA_LENGTH * grad
+        return PatellarLigamentEvaluation(float(T), float(L), xt[0], xa[0])
+
+    def columns(self, ev) -> dict:
+        return {"patellar_ligament_N": ev.tension_N}
+
+
+@dataclass
+class PatellarLigamentEvaluation:
+    tension_N: float
+    length_m: float
+    tuberosity: np.ndarray
+    apex: np.ndarray
+
+
+class PatellofemoralFacets(ConstraintElement):
+    """The two rigid patellar facets on the femoral groove (``knee3d.patellofemoral``): multipliers
+    lambda_i >= 0 (N, along the facet normals), equations the smoothed Fischer-Burmeister function
+    phi(kappa g, lambda) = kappa g + lambda - sqrt((kappa g)^2 + lambda^2 + 2 mu^2) = 0 (Kim 1998
+    eq. 3: g >= 0, lambda >= 0, g lambda = 0), kappa = KAPPA_GAP, mu = FB_SMOOTHING_N. The
+    generalized force of a unit facet force is dg/dq (envelope theorem) and its derivative d2g/dq2."""
+
+    multipliers = ("pf_medial_N", "pf_lateral_N")
+    equations = (Equation("pf_medial_complementarity", "N", KAPPA_GAP * GAP_TOL_M),
+                 Equation("pf_lateral_complementarity", "N", KAPPA_GAP * GAP_TOL_M))
+
+    def __init__(self, name: str, contact: PatellofemoralContact):
+        self.name = name
+        self.contact = contact
+
+    def workspace(self):
+        return self.contact.workspace()
+
+    def add_constraint(self, kin, multipliers, inputs, workspace, acc, m, e, derivatives):
+        pf = self.contact.evaluate(kin, derivatives, workspace=workspace)
+        if pf.dgap_dq is None:  # first derivative by the envelope theorem: -J^T [n; x x n]
+            Jp = kin.patella.jacobian
+            dgap = -(pf.normals @ Jp[:3] + np.cross(pf.groove_points, pf.normals) @ Jp[3:])
+        else:
+            dgap = pf.dgap_dq
+        lam = multipliers
+        acc.unit_force[:, m:m + 2] = dgap.T
+        acc.tau += lam @ dgap
+        a = KAPPA_GAP * pf.gap
+        root = np.sqrt(a * a + lam * lam + 2 * FB_SMOOTHING_N ** 2)
+        acc.constraint[e:e + 2] = a + lam - root
+        if derivatives:
+            acc.dtau_dq += lam[0] * pf.d2gap_dq2[0] + lam[1] * pf.d2gap_dq2[1]
+            acc.dconstraint_dq[e:e + 2] = ((1 - a / root) * KAPPA_GAP)[:, None] * dgap
+            acc.dconstraint_dmultiplier[e, m] = 1 - lam[0] / root[0]
+            acc.dconstraint_dmultiplier[e + 1, m + 1] = 1 - lam[1] / root[1]
+        return FacetEvaluation(pf, np.array(lam, float))
+
+    def columns(self, ev) -> dict:
+        names = self.contact.names
+        row = {f"pf_{c}_N": ev.forces[i] for i, c in enumerate(names)}
+        # the resultant on the patella: the magnitude of the vector sum of the two facet forces (each
+        # along its facet normal), not the sum of their magnitudes
+        row["pf_total_N"] = float(np.linalg.norm(ev.forces @ ev.contact.normals))
+        for i, c in enumerate(names):
+            for axis, v in zip("xyz", ev.contact.groove_points[i]):
+                row[f"pf_{c}_point_{axis}_mm"] = 1e3 * v
+        return row
+
+
+@dataclass
+class FacetEvaluation:
+    contact: object  # PatellofemoralContactState
+    forces: np.ndarray  # (2,) N
+
+
+@_jit
+def _pad_unit_kernel(Rt, tt, Jt, dJt, pad_body, derivatives):
+    """The pad's unit force on the tibia: at x = R p + t along e = w/|w|, w = (y_1, -y_0, 0) with y the
+    tibial long axis (perpendicular to the shank in the sagittal plane). Returns x, e, G, dG/dq."""
+    nq = Jt.shape[1]
+    x = np.empty((1, 3))
+    for a in range(3):
+        x[0, a] = (pad_body[0] * Rt[a, 0] + pad_body[1] * Rt[a, 1] + pad_body[2] * Rt[a, 2]) + tt[a]
+    y0, y1, y2 = Rt[0, 1], Rt[1, 1], Rt[2, 1]
+    nw = np.sqrt(y1 * y1 + y0 * y0)
+    e = np.empty((1, 3))
+    e[0, 0], e[0, 1], e[0, 2] = y1 / nw, -y0 / nw, 0.0
+    de = np.zeros((1, 3, nq))
+    for k in range(nq):
+        w0, w1, w2 = Jt[3, k], Jt[4, k], Jt[5, k]
+        dy0, dy1 = w1 * y2 - w2 * y1, w2 * y0 - w0 * y2
+        dw = (dy1, -dy0, 0.0)
+        for a in range(3):
+            s = 0.0
+            for b in range(3):
+                s += ((1.0 if a == b else 0.0) - e[0, a] * e[0, b]) * dw[b]
+            de[0, a, k] = s / nw
+    dx = point_jacobians_kernel(x, Jt)
+    G, dG = wrench_kernel(Jt, dJt, x, e, de, dx, np.zeros(3), np.zeros((3, nq)), derivatives)
+    return x[0], e[0], G, dG
+
+
+class PadReaction(ConstraintElement):
+    """The dynamometer pad at ``pad_point_m`` (tibial frame): multiplier P (N; > 0 pushes the shank
+    anteriorly, resisting flexion), along e perpendicular to the shank in the sagittal plane. It has
+    no equation of its own: it balances the flexion coordinate, which the problem prescribes."""
+
+    multipliers = ("pad_force_N",)
+    equations = ()
+
+    def __init__(self, name: str, pad_point_m):
+        self.name = name
+        self.pad_point_m = np.asarray(pad_point_m, float)
+
+    def add_constraint(self, kin, multipliers, inputs, workspace, acc, m, e, derivatives):
+        tib = kin.tibia
+        x, d, G, dG = _pad_unit_kernel(tib.rotation, tib.translation, tib.jacobian,
+                                       tib.jacobian_derivative if derivatives else _NO_DJ, self.pad_point_m,
+                                       derivatives)
+        P = multipliers[0]
+        acc.unit_force[:, m] = G
+        acc.tau += P * G
+        if derivatives:
+            acc.dtau_dq += P * dG
+        return PadEvaluation(float(P), x, d, G)
+
+
+@dataclass
+class PadEvaluation:
+    force_N: float
+    point: np.ndarray
+    direction: np.ndarray
+    unit_generalized_force: np.ndarray

@@ -1,0 +1,229 @@
+"""The knee as a constant model and a per-thread data object, and the one force-element contract.
+
+After Pinocchio's ``algorithm(model, data, q)``: a :class:`KneeModel` holds what never changes
+(the multibody tree, its named bodies and coordinates, the force elements and their parameters);
+a :class:`KneeData` (``model.create_data()``) holds everything an evaluation writes: Pinocchio's
+data, and per element its workspace (scratch buffers and the warm starts of its inner solvers:
+contact points, wrap geodesics). One data per thread or Dask worker; ``snapshot``/``restore``
+copy the warm starts, so a result can be made independent of what was solved before.
+
+**The element contract** (after OpenSim's ``Force::computeForce``, which adds each element's
+generalized forces into a shared vector): every element answers "my generalized force and its
+derivative at q" by *adding* into an :class:`Accumulator`:
+
+* a **force element** adds tau_e(q, inputs) to ``acc.tau`` and d tau_e/dq to ``acc.dtau_dq``
+  (inputs such as the muscles' activation come from the problem);
+* a **constraint element** owns multipliers lambda (a contact force, a ligament tension, a pad
+  force) and, optionally, equations h(q, lambda) = 0 (a complementarity, an inextensible length).
+  It writes the generalized force of a unit multiplier G (column of ``acc.unit_force``), adds
+  G lambda to ``acc.tau`` and lambda dG/dq to ``acc.dtau_dq``, and writes h, dh/dq and dh/dlambda
+  into ``acc.constraint``, ``acc.dconstraint_dq``, ``acc.dconstraint_dmultiplier``.
+
+Each element returns its evaluation (named, for outputs and viewers), stored in
+``acc.evaluations[name]``. Problems (``knee3d.problems``) choose which coordinates are free,
+which generalized-force rows and constraint equations must vanish, and solve; none of them lists
+the elements.
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass
+
+import numpy as np
+
+from .errors import Knee3dError
+from .kinematics import KinematicState, KneeKinematics
+
+
+class Accumulator:
+    """Generalized forces of every element at one configuration, and their derivatives (SI).
+
+    ``tau`` (nq,), ``dtau_dq`` (nq, nq); for the constraint elements ``unit_force`` (nq, nm): the
+    generalized force of a unit multiplier, ``constraint`` (ne,), ``dconstraint_dq`` (ne, nq),
+    ``dconstraint_dmultiplier`` (ne, nm); ``evaluations``: element name -> its evaluation.
+    """
+
+    __slots__ = ("tau", "dtau_dq", "unit_force", "constraint", "dconstraint_dq", "dconstraint_dmultiplier",
+                 "evaluations")
+
+    def __init__(self, nq: int, n_multipliers: int, n_equations: int):
+        self.tau = np.zeros(nq)
+        self.dtau_dq = np.zeros((nq, nq))
+        self.unit_force = np.zeros((nq, n_multipliers))
+        self.constraint = np.zeros(n_equations)
+        self.dconstraint_dq = np.zeros((n_equations, nq))
+        self.dconstraint_dmultiplier = np.zeros((n_equations, n_multipliers))
+        self.evaluations: dict = {}
+
+
+@dataclass(frozen=True)
+class Equation:
+    """One constraint equation of an element: name, unit of its residual, and how its residual maps
+    to the physical tolerance: converged when |residual| <= ``tolerance`` (in ``unit``)."""
+
+    name: str
+    unit: str
+    tolerance: float
+
+
+class ForceElement:
+    """Base of the force elements (see the module docstring). Subclasses set ``name`` and implement
+    :meth:`add`; ``inputs`` names the problem inputs they read (e.g. ``("activation",)``)."""
+
+    name: str = ""
+    inputs: tuple = ()
+    multipliers: tuple = ()  # constraint elements: names of their multipliers (with units)
+    equations: tuple = ()  # constraint elements: their Equation s
+
+    def workspace(self):
+        """A new mutable workspace (scratch, warm starts) for one KneeData; None if stateless."""
+        return None
+
+    def add(self, kin: KinematicState, inputs: dict, workspace, acc: Accumulator, derivatives: bool):
+        """Add the generalized force at ``kin`` (and with ``derivatives`` its q-derivative) into
+        ``acc``; return the element's evaluation (any object, read by its ``columns``)."""
+        raise NotImplementedError
+
+    def columns(self, evaluation) -> dict:
+        """Named outputs of one evaluation (CSV columns: degrees and millimetres at this edge)."""
+        return {}
+
+
+class ConstraintElement(ForceElement):
+    """A force element with multipliers. :meth:`add_constraint` gets the multipliers' values and
+    the offsets of its columns (``m``) and equation rows (``e``) in the accumulator."""
+
+    def add(self, kin, inputs, workspace, acc, derivatives):  # pragma: no cover - constraint elements use add_constraint
+        raise Knee3dError(f"{self.name} is a constraint element: it is added with its multipliers")
+
+    def add_constraint(self, kin: KinematicState, multipliers: np.ndarray, inputs: dict, workspace,
+                       acc: Accumulator, m: int, e: int, derivatives: bool):
+        raise NotImplementedError
+
+
+class KneeModel:
+    """The constant part: the multibody tree (``kinematics``) and the force elements, in order.
+
+    ``multiplier_names`` / ``equation_names`` list the constraint elements' multipliers and
+    equations in accumulator order; ``coordinate(name)`` maps a coordinate name to its index.
+    """
+
+    def __init__(self, kinematics: KneeKinematics, elements, name: str = "knee"):
+        self.name = name
+        self.kinematics = kinematics
+        self.elements = tuple(elements)
+        names = [el.name for el in self.elements]
+        if len(set(names)) != len(names) or not all(names):
+            raise Knee3dError(f"model {name!r}: elements need distinct, non-empty names, got {names}")
+        self._by_name = {el.name: el for el in self.elements}
+        self.coordinate_names = tuple(kinematics.coordinate_names)
+        self.nq = len(self.coordinate_names)
+        self._coordinate_index = {n: i for i, n in enumerate(self.coordinate_names)}
+        self.multiplier_names, self.equations = [], []
+        self._multiplier_offset, self._equation_offset = {}, {}
+        for el in self.elements:
+            self._multiplier_offset[el.name] = len(self.multiplier_names)
+            self._equation_offset[el.name] = len(self.equations)
+            self.multiplier_names += list(el.multipliers)
+            self.equations += list(el.equations)
+        self.multiplier_names = tuple(self.multiplier_names)
+        self.equations = tuple(self.equations)
+        self.equation_names = tuple(eq.name for eq in self.equations)
+        self._constraints = tuple(el for el in self.elements if isinstance(el, ConstraintElement))
+
+    def element(self, name: str) -> ForceElement:
+        try:
+            return self._by_name[name]
+        except KeyError:
+            raise Knee3dError(f"model {self.name!r} has no element {name!r}; it has {', '.join(self._by_name)}") from None
+
+    def has_element(self, name: str) -> bool:
+        return name in self._by_name
+
+    def coordinate(self, name: str) -> int:
+        try:
+            return self._coordinate_index[name]
+        except KeyError:
+            raise Knee3dError(f"unknown coordinate {name!r}; coordinates: {', '.join(self.coordinate_names)}") from None
+
+    def coordinates(self, names) -> np.ndarray:
+        return np.array([self.coordinate(n) for n in names], np.int64)
+
+    def multipliers(self, element: str) -> slice:
+        """The slice of ``element``'s multipliers in the model's multiplier vector."""
+        lo = self._multiplier_offset[element]
+        return slice(lo, lo + len(self.element(element).multipliers))
+
+    def equation_rows(self, element: str) -> slice:
+        lo = self._equation_offset[element]
+        return slice(lo, lo + len(self.element(element).equations))
+
+    def create_data(self) -> "KneeData":
+        return KneeData(self)
+
+    def with_element(self, element: ForceElement) -> "KneeModel":
+        """The same model with the element of the same name replaced (a new model; this one is unchanged)."""
+        self.element(element.name)
+        return KneeModel(self.kinematics, [element if el.name == element.name else el for el in self.elements],
+                         self.name)
+
+    def assemble(self, data: "KneeData", q, multipliers=None, inputs: dict | None = None, derivatives: bool = True,
+                 kin: KinematicState | None = None) -> tuple[KinematicState, Accumulator]:
+        """Every element's generalized force (and derivatives) at ``q`` with the constraint
+        multipliers ``multipliers`` (default 0): the one accumulation every problem uses."""
+        inputs = {} if inputs is None else inputs
+        if kin is None:
+            kin = self.kinematics.compute(q, derivatives, data=data.pin)
+        acc = Accumulator(self.nq, len(self.multiplier_names), len(self.equations))
+        lam = np.zeros(len(self.multiplier_names)) if multipliers is None else multipliers
+        ws = data.workspaces
+        for el in self.elements:
+            if isinstance(el, ConstraintElement):
+                m, e = self._multiplier_offset[el.name], self._equation_offset[el.name]
+                acc.evaluations[el.name] = el.add_constraint(kin, lam[m:m + len(el.multipliers)], inputs,
+                                                             ws[el.name], acc, m, e, derivatives)
+            else:
+                acc.evaluations[el.name] = el.add(kin, inputs, ws[el.name], acc, derivatives)
+        return kin, acc
+
+    def columns(self, evaluations: dict) -> dict:
+        """Every element's named outputs, in element order (an added element adds its columns)."""
+        row = {}
+        for el in self.elements:
+            if el.name in evaluations:
+                row.update(el.columns(evaluations[el.name]))
+        return row
+
+
+class KneeData:
+    """Everything an evaluation of ``model`` writes: Pinocchio's data and one workspace per element.
+
+    Not shared between threads (make one per thread or worker: ``model.create_data()``).
+    ``snapshot()`` returns a copy of the warm starts; ``restore(snapshot)`` puts them back (also into
+    the data of another model with the same elements, e.g. a perturbed copy)."""
+
+    def __init__(self, model: KneeModel):
+        self.model = model
+        self.pin = model.kinematics.create_pin_data()
+        self.workspaces = {el.name: el.workspace() for el in model.elements}
+
+    def snapshot(self) -> dict:
+        return {name: (None if ws is None else ws.snapshot()) for name, ws in self.workspaces.items()}
+
+    def restore(self, snapshot: dict) -> None:
+        for name, snap in snapshot.items():
+            ws = self.workspaces.get(name)
+            if ws is not None and snap is not None:
+                ws.restore(snap)
+
+    def reset(self) -> None:
+        """Forget every warm start (the next evaluation starts its inner solvers cold)."""
+        self.workspaces = {el.name: el.workspace() for el in self.model.elements}
+
+    def copy(self) -> "KneeData":
+        new = KneeData.__new__(KneeData)
+        new.model = self.model
+        new.pin = self.model.kinematics.create_pin_data()
+        new.workspaces = {k: copy.deepcopy(v) for k, v in self.workspaces.items()}
+        return new
