@@ -1,7 +1,9 @@
-"""Command line: ``knee3d passive | laxity | calibrate-ligaments``.
+"""Command line: ``knee3d passive | laxity | sweep | reproduce | calibrate-muscles |
+calibrate-ligaments | lump-ligaments`` here, ``view`` (``cli_view``) and ``sensitivity``
+(``cli_sensitivity``) in modules of their own; :func:`build_parser` assembles them, :func:`main` runs one.
 
-Exit status: 0 success; 1 a knee3d error (bad parameter file, angle out of range, ...), with the
-message on stderr; 3 the command finished but some angle did not converge (those rows say
+Exit status (``cli_common``): 0 success; 1 a knee3d error (bad parameter file, angle out of range, ...),
+with the message on stderr; 3 the command finished but some angle did not converge (those rows say
 ``converged=false`` with their diagnostics).
 """
 
@@ -13,58 +15,14 @@ from pathlib import Path
 
 import numpy as np
 
+from . import cli_sensitivity, cli_view
+from .cli_common import (COCONTRACTION, EXIT_ERROR, EXIT_NOT_CONVERGED, EXIT_OK, GRAVITY, PARAMS, PRELOAD,
+                         TORQUE_TARGETS, add_angles, add_isometric_options, add_out, add_passive_options, add_task,
+                         counter, isometric_knee, parse_angles, passive_conditions, passive_knee, progress)
 from .errors import Knee3dError
 
-EXIT_ERROR = 1
-EXIT_NOT_CONVERGED = 3
-
-
-def parse_angles(text: str) -> np.ndarray:
-    """``start:stop:step`` (inclusive of stop) or a comma list, in degrees."""
-    try:
-        if ":" in text:
-            parts = [float(p) for p in text.split(":")]
-            if len(parts) == 2:
-                parts.append(5.0)
-            if len(parts) != 3:
-                raise ValueError
-            start, stop, step = parts
-            if step <= 0 or stop < start:
-                raise Knee3dError(f"angle range {text!r}: need start <= stop and a positive step")
-            n = int(np.floor((stop - start) / step + 1e-9)) + 1
-            return start + step * np.arange(n)
-        return np.array([float(p) for p in text.split(",") if p.strip()])
-    except ValueError:
-        raise Knee3dError(f"cannot read angles {text!r}: use start:stop:step (e.g. 0:90:15) or a list 0,30,60") from None
-
-
-def _progress(total, desc):
-    try:
-        from tqdm import tqdm
-    except ImportError:  # pragma: no cover
-        return None, None
-    bar = tqdm(total=total, desc=desc, unit="angle" if total else "eval", file=sys.stderr, disable=None,
-               leave=False)
-    return bar, bar.update
-
-
-def _counter(desc):
-    """An open-ended progress bar for calibrations (one tick per evaluation) and its callback."""
-    bar, _ = _progress(None, desc)
-    return bar, ((lambda n: bar.update(1)) if bar is not None else None)
-
-
-def _conditions(args):
-    from .experiments.passive import PassiveConditions
-    if not np.isfinite(args.preload) or args.preload < 0:
-        raise Knee3dError(f"--preload must be a finite force >= 0 N, got {args.preload}")
-    return PassiveConditions(preload_N=args.preload, gravity=args.gravity)
-
-
-def _knee(args):
-    from .equilibrium import PassiveKnee
-    from .parameters import load_parameters
-    return PassiveKnee(load_parameters(args.params))
+# parse_angles and the exit codes are re-exported: ``from knee3d.cli import main, parse_angles``
+__all__ = ["EXIT_ERROR", "EXIT_NOT_CONVERGED", "EXIT_OK", "build_parser", "main", "parse_angles"]
 
 
 def cmd_passive(args) -> int:
@@ -72,14 +30,12 @@ def cmd_passive(args) -> int:
     from .outputs.plots import plot_passive
     from .outputs.tables import state_columns, write_csv
     angles = check_flexion_angles(parse_angles(args.flexion))
-    conditions = _conditions(args)
-    knee = _knee(args)
+    conditions = passive_conditions(args)
+    knee = passive_knee(args)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    bar, cb = _progress(len(angles), "passive path")
-    sweep = passive_path(knee, angles, conditions, progress=cb)
-    if bar is not None:
-        bar.close()
+    with progress(len(angles), "passive path") as cb:
+        sweep = passive_path(knee, angles, conditions, progress=cb)
     rows = [state_columns(knee, r) for r in sweep.results]
     csv_path = write_csv(rows, out / "passive.csv")
     png = plot_passive(rows, out / "passive.png")
@@ -92,16 +48,14 @@ def cmd_laxity(args) -> int:
     from .outputs.plots import plot_laxity
     from .outputs.tables import state_columns, write_csv
     angles = check_flexion_angles(parse_angles(args.flexion))
-    conditions = _conditions(args)
-    knee = _knee(args)
+    conditions = passive_conditions(args)
+    knee = passive_knee(args)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    bar, cb = _progress(2 * len(angles), f"{args.test} laxity")
     from .experiments.passive import passive_path
-    unloaded = passive_path(knee, angles, conditions, progress=cb)
-    res = laxity(knee, args.test, args.load, angles, conditions, progress=cb, unloaded=unloaded)
-    if bar is not None:
-        bar.close()
+    with progress(2 * len(angles), f"{args.test} laxity") as cb:
+        unloaded = passive_path(knee, angles, conditions, progress=cb)
+        res = laxity(knee, args.test, args.load, angles, conditions, progress=cb, unloaded=unloaded)
     rows = []
     for a, d, r, u in zip(angles, res.displacement, res.loaded, res.unloaded):
         row = {"flexion_deg": a, "load": res.load, "displacement": d}
@@ -132,20 +86,17 @@ def cmd_calibrate(args) -> int:
     everything = load_laxity_targets(data)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    bar, cb = _counter("calibrating (laxity-set evaluations)")
     if not (args.prior_sigma > 0 and args.prior_weight >= 0):
         raise Knee3dError("--prior-sigma must be > 0 and --prior-weight >= 0")
-    res = calibrate_ligaments(params, targets, _conditions(args), fit_stiffness=args.fit_stiffness,
-                              prior_sigma=args.prior_sigma, prior_weight=args.prior_weight,
-                              max_evaluations=args.max_evaluations,
-                              progress=cb)
-    if bar is not None:
-        bar.close()
+    with counter("calibrating (laxity-set evaluations)") as cb:
+        res = calibrate_ligaments(params, targets, passive_conditions(args), fit_stiffness=args.fit_stiffness,
+                                  prior_sigma=args.prior_sigma, prior_weight=args.prior_weight,
+                                  max_evaluations=args.max_evaluations, progress=cb)
     save_parameters(res.params, out, calibrated_header(res, str(data)), calibrated_sources(res))
     report = out.with_suffix(".report.md")
     # predictions for every target in the file, fitted or not
-    pred_before, _ = model_laxities(res.initial, everything, _conditions(args))
-    pred_after, _ = model_laxities(res.params, everything, _conditions(args))
+    pred_before, _ = model_laxities(res.initial, everything, passive_conditions(args))
+    pred_after, _ = model_laxities(res.params, everything, passive_conditions(args))
     from .equilibrium import PassiveKnee
     from .experiments.restraints import roles_report
     report.write_text(calibration_report(res, out.name, Path(data).name, everything, pred_before, pred_after)
@@ -154,16 +105,7 @@ def cmd_calibrate(args) -> int:
     print(f"wrote {out}, {report} and {out.with_suffix('.report.png')}")
     print(f"normalized RMS laxity error: {res.rms_normalized(res.model_before):.3f} -> "
           f"{res.rms_normalized(res.model_after):.3f}; {res.message}")
-    return 0 if res.success else EXIT_NOT_CONVERGED
-
-
-def _isometric_knee(args):
-    from .isometric import IsometricKnee
-    from .muscle_parameters import load_muscle_set
-    from .parameters import load_parameters
-    from .patellofemoral import load_patellofemoral
-    return IsometricKnee(load_parameters(args.params), load_muscle_set(args.muscles),
-                         load_patellofemoral(args.patellofemoral), pad_distance_m=args.pad_distance)
+    return EXIT_OK if res.success else EXIT_NOT_CONVERGED
 
 
 def _run_sweep(knee, task_name, angles, cocontraction=0.0):
@@ -171,10 +113,8 @@ def _run_sweep(knee, task_name, angles, cocontraction=0.0):
     from .isometric import IsometricTask
     from .outputs.tables import isometric_columns
     task = IsometricTask(task_name, cocontraction)
-    bar, cb = _progress(len(angles), f"{task_name} sweep")
-    sweep = isometric_sweep(knee, task, angles, progress=cb)
-    if bar is not None:
-        bar.close()
+    with progress(len(angles), f"{task_name} sweep") as cb:
+        sweep = isometric_sweep(knee, task, angles, progress=cb)
     return [isometric_columns(knee, r) for r in sweep.results]
 
 
@@ -182,7 +122,7 @@ def cmd_sweep(args) -> int:
     from .experiments.passive import check_flexion_angles
     from .outputs.tables import write_csv
     angles = check_flexion_angles(parse_angles(args.angles))
-    knee = _isometric_knee(args)
+    knee = isometric_knee(args)
     rows = _run_sweep(knee, args.task, angles, args.cocontraction)
     path = write_csv(rows, Path(args.out) / f"{args.task}.csv")
     return _summary([r["converged"] for r in rows], angles, [path], {args.task: rows})
@@ -195,7 +135,7 @@ def cmd_reproduce(args) -> int:
     from .outputs.tables import write_csv
     angles = check_flexion_angles(parse_angles(args.angles))
     targets = load_torque_targets(args.targets)
-    knee = _isometric_knee(args)
+    knee = isometric_knee(args)
     out = Path(args.out)
     tables, paths, conv = {}, [], []
     for task in ("extension", "flexion"):
@@ -224,11 +164,9 @@ def cmd_calibrate_muscles(args) -> int:
     params, muscles, pf = load_parameters(args.params), load_muscle_set(start), load_patellofemoral(args.patellofemoral)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    bar, cb = _counter("calibrating muscles (sweep pairs)")
-    res = calibrate_muscles(params, muscles, pf, targets, angles, max_evaluations=args.max_evaluations,
-                            progress=cb)
-    if bar is not None:
-        bar.close()
+    with counter("calibrating muscles (sweep pairs)") as cb:
+        res = calibrate_muscles(params, muscles, pf, targets, angles, max_evaluations=args.max_evaluations,
+                                progress=cb)
     write_calibrated_muscles(res, start, out, Path(data).name)
     from .experiments.isometric import isometric_sweep
     from .experiments.muscle_calibration import agonist_activity
@@ -241,7 +179,7 @@ def cmd_calibrate_muscles(args) -> int:
     print(f"wrote {out}, {report} and {out.with_suffix('.report.png')}")
     print(f"normalized RMS torque error: {res.rms_normalized(res.before):.3f} -> {res.rms_normalized(res.after):.3f}; "
           f"{res.message}")
-    return 0 if res.success else EXIT_NOT_CONVERGED
+    return EXIT_OK if res.success else EXIT_NOT_CONVERGED
 
 
 def cmd_lump_ligaments(args) -> int:
@@ -255,15 +193,13 @@ def cmd_lump_ligaments(args) -> int:
     if out.is_dir():
         raise Knee3dError(f"--out {out}: is a folder; name the parameter file to write")
     out.parent.mkdir(parents=True, exist_ok=True)
-    bar, cb = _counter("strand knee poses")
-    res = lump_ligaments(base, strands, BUNDLE_SETS[args.bundles], _conditions(args), progress=cb)
-    if bar is not None:
-        bar.close()
+    with counter("strand knee poses") as cb:
+        res = lump_ligaments(base, strands, BUNDLE_SETS[args.bundles], passive_conditions(args), progress=cb)
     save_parameters(res.params, out, lumped_header(res, str(start), str(strand_file)), lumped_sources(res))
     report = out.with_suffix(".report.md")
     report.write_text(lumping_report(res, out.name))
     print(f"wrote {out} and {report}")
-    return 0
+    return EXIT_OK
 
 
 def _summary(converged, angles, paths, tables=None) -> int:
@@ -281,67 +217,57 @@ def _summary(converged, angles, paths, tables=None) -> int:
         bad = [f"{a:g}" for a, c in zip(angles, converged) if not c]
         print(f"not converged at {', '.join(bad)} deg (see the converged/status columns)", file=sys.stderr)
         return EXIT_NOT_CONVERGED
-    return 0
+    return EXIT_OK
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="knee3d", description="3-D musculoskeletal knee model (after Kim 1998)")
     sub = p.add_subparsers(dest="command", required=True)
 
-    def common(sp):
-        sp.add_argument("--params", default=None, help="knee parameter TOML file (default: the packaged knee)")
-        sp.add_argument("--preload", type=float, default=20.0, help="compressive preload along the tibia, N (default 20)")
-        sp.add_argument("--gravity", action="store_true", help="gravity on the shank (seated posture); off by default")
-
     sp = sub.add_parser("passive", help="passive path (unloaded knee under the preload) over flexion")
-    sp.add_argument("--flexion", default="0:120:5", help="angles in deg, start:stop:step (default 0:120:5)")
-    sp.add_argument("--out", required=True, help="output folder (passive.csv, passive.png)")
-    common(sp)
+    add_angles(sp, "0:120:5", "angles in deg, start:stop:step (default 0:120:5)", flag="--flexion")
+    add_out(sp, "output folder (passive.csv, passive.png)")
+    add_passive_options(sp)
     sp.set_defaults(func=cmd_passive)
 
     from .experiments.passive import LAXITY_TESTS
     sp = sub.add_parser("laxity", help="in vitro style laxity test over flexion")
     sp.add_argument("--test", required=True, choices=list(LAXITY_TESTS))
     sp.add_argument("--load", required=True, type=float, help="load magnitude: N for drawer tests, N m for rotations")
-    sp.add_argument("--flexion", default="0:90:15", help="angles in deg (default 0:90:15)")
-    sp.add_argument("--out", required=True, help="output folder (laxity-<test>.csv and .png)")
+    add_angles(sp, "0:90:15", flag="--flexion")
+    add_out(sp, "output folder (laxity-<test>.csv and .png)")
     sp.add_argument("--data", default=None, help="laxity data CSV for the plot (default: the packaged copy)")
-    common(sp)
+    add_passive_options(sp)
     sp.set_defaults(func=cmd_laxity)
 
-    def isometric_common(sp, muscles_default="the packaged muscles"):
-        sp.add_argument("--params", default=None, help="knee parameter TOML file (default: the packaged knee)")
-        sp.add_argument("--muscles", default=None, help=f"muscle TOML file (default: {muscles_default})")
-        sp.add_argument("--patellofemoral", default=None, help="patellofemoral TOML file (default: packaged)")
-        sp.add_argument("--pad-distance", type=float, default=0.35, help="pad distance below the knee, m (default 0.35)")
-
     sp = sub.add_parser("sweep", help="maximum isometric extension or flexion over flexion angles")
-    sp.add_argument("--task", required=True, choices=["extension", "flexion"])
-    sp.add_argument("--angles", default="0:90:5", help="angles in deg (default 0:90:5)")
-    sp.add_argument("--out", required=True, help="output folder (<task>.csv)")
-    sp.add_argument("--cocontraction", type=float, default=0.0, help="antagonist activation (default 0; never below the muscle file's minimum_activation, 0.01 for the packaged muscles)")
-    isometric_common(sp)
+    add_task(sp)
+    add_angles(sp, "0:90:5")
+    add_out(sp, "output folder (<task>.csv)")
+    COCONTRACTION.add(sp)
+    add_isometric_options(sp)
     sp.set_defaults(func=cmd_sweep)
 
     sp = sub.add_parser("reproduce", help="the main job: both isometric sweeps, tables and figures")
-    sp.add_argument("--out", default="results", help="output folder (default results)")
-    sp.add_argument("--angles", default="0:90:5", help="angles in deg (default 0:90:5)")
-    sp.add_argument("--targets", default=None, help="torque targets CSV (default: the packaged human data)")
-    isometric_common(sp)
+    add_out(sp, "output folder (default results)", default="results")
+    add_angles(sp, "0:90:5")
+    TORQUE_TARGETS.add(sp)
+    add_isometric_options(sp)
     sp.set_defaults(func=cmd_reproduce)
 
     sp = sub.add_parser("calibrate-muscles", help="fit muscle force scales and tendon slack lengths to torque data")
-    sp.add_argument("--out", required=True, help="muscle TOML to write (plus .report.md and .report.png)")
-    sp.add_argument("--angles", default="0:90:5", help="sweep angles of the fit, deg (default 0:90:5, the grid of reproduce)")
-    sp.add_argument("--targets", default=None, help="torque targets CSV (default: the packaged human data)")
-    sp.add_argument("--max-evaluations", type=int, default=120, help="limit on Levenberg-Marquardt trial evaluations (each: both sweeps), after the start grid")
-    isometric_common(sp, "the uncalibrated Lenhart 2015 base, the start of the fit")
+    add_out(sp, "muscle TOML to write (plus .report.md and .report.png)")
+    add_angles(sp, "0:90:5", "sweep angles of the fit, deg (default 0:90:5, the grid of reproduce)")
+    TORQUE_TARGETS.add(sp)
+    sp.add_argument("--max-evaluations", type=int, default=120, help="limit on Levenberg-Marquardt trial evaluations "
+                    "(each: both sweeps), after the start grid")
+    add_isometric_options(sp, "the uncalibrated Lenhart 2015 base, the start of the fit")
     sp.set_defaults(func=cmd_calibrate_muscles)
 
     sp = sub.add_parser("calibrate-ligaments", help="fit ligament reference strains to laxity data")
-    sp.add_argument("--params", default=None, help="starting parameter file (default: the packaged uncalibrated base)")
+    PARAMS.add(sp, help="starting parameter file (default: the packaged uncalibrated base)")
     sp.add_argument("--data", default=None, help="laxity data CSV (default: the packaged copy of the pooled cadaver data)")
-    sp.add_argument("--out", required=True, help="parameter file to write (plus .report.md and .report.png)")
+    add_out(sp, "parameter file to write (plus .report.md and .report.png)")
     sp.add_argument("--fit-stiffness", action="store_true", help="also fit one stiffness scale per ligament group")
     sp.add_argument("--tests", default="auto",
                     help="laxity tests to fit, comma separated (default auto: all but external rotation, and external "
@@ -350,8 +276,8 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--prior-sigma", type=float, default=0.02,
                     help="strain deviation from the starting reference strain that costs as much as one target spread")
     sp.add_argument("--prior-weight", type=float, default=1.0, help="weight of that prior (0 switches it off)")
-    sp.add_argument("--preload", type=float, default=20.0, help="compressive preload, N (default 20)")
-    sp.add_argument("--gravity", action="store_true", help="gravity on the shank during the laxity tests")
+    PRELOAD.add(sp, help="compressive preload, N (default 20)")
+    GRAVITY.add(sp, help="gravity on the shank during the laxity tests")
     sp.set_defaults(func=cmd_calibrate)
 
     from .experiments.lumping import BUNDLE_SETS
@@ -359,16 +285,15 @@ def build_parser() -> argparse.ArgumentParser:
                         "and stiffness to the strands' summed force)")
     sp.add_argument("--bundles", default="kim12", choices=list(BUNDLE_SETS),
                     help="bundle set: Kim's 12 (default) or the 12 plus the posterolateral corner (PFL)")
-    sp.add_argument("--params", default=None, help="knee file whose contact, surfaces and shank are kept "
-                    "(default: the packaged uncalibrated base)")
+    PARAMS.add(sp, help="knee file whose contact, surfaces and shank are kept "
+                        "(default: the packaged uncalibrated base)")
     sp.add_argument("--strands", default=None, help="strand TOML (default: the packaged Lenhart 2015 strands)")
-    sp.add_argument("--out", required=True, help="parameter file to write (plus .report.md)")
-    sp.add_argument("--preload", type=float, default=20.0, help="compressive preload of the strand knee's poses, N")
-    sp.add_argument("--gravity", action="store_true", help="gravity on the shank during those solves")
+    add_out(sp, "parameter file to write (plus .report.md)")
+    PRELOAD.add(sp, help="compressive preload of the strand knee's poses, N")
+    GRAVITY.add(sp, help="gravity on the shank during those solves")
     sp.set_defaults(func=cmd_lump_ligaments)
 
-    from . import cli_sensitivity, cli_view  # commands of their own modules: view, sensitivity
-    cli_view.register(sub)
+    cli_view.register(sub)  # commands of their own modules: view, sensitivity
     cli_sensitivity.register(sub)
     return p
 

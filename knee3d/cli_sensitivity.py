@@ -16,9 +16,9 @@ from pathlib import Path
 
 import numpy as np
 
+from .cli_common import (EXIT_INTERRUPTED, EXIT_NOT_CONVERGED, EXIT_OK, add_angles, add_isometric_options, add_out,
+                         add_task, parse_angles, progress)
 from .errors import Knee3dError
-
-EXIT_INTERRUPTED = 130
 
 
 def register(sub) -> None:
@@ -30,15 +30,15 @@ def register(sub) -> None:
     sp.add_argument("--space", required=True,
                     help="parameter space TOML, or a packaged space name (ligaments-contact, muscles)")
     sp.add_argument("--method", required=True, choices=["local", "morris", "sobol"])
-    sp.add_argument("--task", default="extension", choices=["extension", "flexion"])
-    sp.add_argument("--angles", default="0:90:10", help="flexion angles, deg (default 0:90:10)")
+    add_task(sp, default="extension")
+    add_angles(sp, "0:90:10", "flexion angles, deg (default 0:90:10)")
     sp.add_argument("--outputs", default=DEFAULT_OUTPUTS,
                     help="comma list of COLUMN@ANGLE, max(COLUMN), min(COLUMN), mean(COLUMN) or COLUMN (every "
                          f"angle), COLUMN any sweep column (default {DEFAULT_OUTPUTS})")
     sp.add_argument("--samples", type=int, default=None,
                     help="morris: trajectories r (r (D+1) solves, default 10); sobol: base sample N, a power of 2 "
                          "(N (D+2) solves, default 64)")
-    sp.add_argument("--out", required=True, help="output folder (rerun with the same folder to resume)")
+    add_out(sp, "output folder (rerun with the same folder to resume)")
     where = sp.add_mutually_exclusive_group()
     where.add_argument("--workers", type=int, default=None, help="start a local dask cluster with N worker processes")
     where.add_argument("--scheduler", default=None, help="address of an existing dask scheduler (tcp://host:port)")
@@ -51,15 +51,11 @@ def register(sub) -> None:
                          "trajectories / Saltelli blocks that hold them")
     sp.add_argument("--fd-check", action="store_true",
                     help="local: also finite differences of re-solved equilibria, side by side")
-    sp.add_argument("--params", default=None, help="knee parameter TOML file (default: the packaged knee)")
-    sp.add_argument("--muscles", default=None, help="muscle TOML file (default: the packaged muscles)")
-    sp.add_argument("--patellofemoral", default=None, help="patellofemoral TOML file (default: packaged)")
-    sp.add_argument("--pad-distance", type=float, default=0.35, help="pad distance below the knee, m (default 0.35)")
+    add_isometric_options(sp)
     sp.set_defaults(func=cmd_sensitivity)
 
 
 def cmd_sensitivity(args) -> int:
-    from .cli import _progress, parse_angles
     from .experiments.isometric import MAX_FLEXION_DEG
     from .experiments.passive import check_flexion_angles
     from .experiments.sensitivity.model import ModelParameters
@@ -77,12 +73,8 @@ def cmd_sensitivity(args) -> int:
     space = load_space(args.space, model)
     out = Path(args.out)
     try:
-        bar, cb = _progress(len(angles), f"nominal {args.task} sweep")
-        try:
+        with progress(len(angles), f"nominal {args.task} sweep") as cb:
             nominal = nominal_solution(model, args.task, angles, progress=cb)
-        finally:
-            if bar is not None:
-                bar.close()
         outputs = parse_outputs(args.outputs, angles, nominal.output_columns)
         if args.method == "local":
             return _local(args, model, space, nominal, outputs, out)
@@ -98,21 +90,16 @@ def cmd_sensitivity(args) -> int:
 
 
 def _local(args, model, space, nominal, outputs, out):
-    from .cli import _progress
     from .experiments.sensitivity.local import fd_sensitivities, local_sensitivities, local_table
     from .outputs.sensitivity_plots import plot_tornado
     from .outputs.tables import write_csv
     out.mkdir(parents=True, exist_ok=True)
-    bar, cb = _progress(space.dimension, "local sensitivities (parameters)")
-    ls = local_sensitivities(model, space, nominal, progress=cb)
-    if bar is not None:
-        bar.close()
+    with progress(space.dimension, "local sensitivities (parameters)") as cb:
+        ls = local_sensitivities(model, space, nominal, progress=cb)
     fd = None
     if args.fd_check:
-        bar, cb = _progress(space.dimension, "finite differences of re-solved equilibria")
-        fd = fd_sensitivities(model, space, nominal, progress=cb)
-        if bar is not None:
-            bar.close()
+        with progress(space.dimension, "finite differences of re-solved equilibria") as cb:
+            fd = fd_sensitivities(model, space, nominal, progress=cb)
     rows = local_table(ls, outputs, fd)
     paths = [write_csv(rows, out / "local.csv")] + plot_tornado(rows, out / "tornado")
     for p in paths:
@@ -128,8 +115,8 @@ def _local(args, model, space, nominal, outputs, out):
     bad = [s for s in ls.status if not s.startswith("ok")]
     if bad:
         print(f"not differentiated at {len(bad)} angle(s): {'; '.join(sorted(set(bad)))}", file=sys.stderr)
-        return 3
-    return 0
+        return EXIT_NOT_CONVERGED
+    return EXIT_OK
 
 
 def _global(args, model, space, nominal, outputs, out):
@@ -167,15 +154,15 @@ def _global(args, model, space, nominal, outputs, out):
     for p in paths:
         print(f"wrote {p}")
     _print_top(rows, "mu_star" if args.method == "morris" else "ST", "mu*" if args.method == "morris" else "ST")
-    code = 0
+    code = EXIT_OK
     if failed:
         print(f"{len(failed)} of {run.n_samples} samples failed at some angle (their rows in results.csv say "
               f"why): {', '.join(map(str, sorted(failed)[:20]))}", file=sys.stderr)
-        code = 3
+        code = EXIT_NOT_CONVERGED
     skipped = sorted({r["output"] for r in rows if str(r["status"]).startswith("not analysed")})
     if skipped:
         print(f"not analysed: {', '.join(skipped)} (see the status column of indices.csv)", file=sys.stderr)
-        code = 3
+        code = EXIT_NOT_CONVERGED
     return code
 
 

@@ -19,6 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .cli_common import (COCONTRACTION, EXIT_NOT_CONVERGED, EXIT_OK, add_isometric_options, add_task, isometric_knee,
+                         parse_angles, progress)
 from .errors import Knee3dError
 
 DEFAULT_FLEXION_DEG = 60.0
@@ -31,7 +33,7 @@ def register(sub) -> None:
                         description="Solve the isometric task and show the knee: bones, articular surfaces, "
                                     "ligaments coloured by tension, muscle paths, contact points, forces and "
                                     "contact patches, the pad force (docs/viewer.md).")
-    sp.add_argument("--task", required=True, choices=["extension", "flexion"])
+    add_task(sp)
     which = sp.add_mutually_exclusive_group()
     which.add_argument("--flexion", type=float, default=None,
                        help=f"flexion angle, deg (default {DEFAULT_FLEXION_DEG:g})")
@@ -41,16 +43,12 @@ def register(sub) -> None:
     sp.add_argument("--serve", action="store_true",
                     help="show the scene in a live meshcat server (runs until Ctrl-C) instead of a static page")
     sp.add_argument("--camera", default="joint", choices=list(CAMERAS), help="initial view (default joint)")
-    sp.add_argument("--cocontraction", type=float, default=0.0, help="antagonist activation (default 0; never below the muscle file's minimum_activation, 0.01 for the packaged muscles)")
-    sp.add_argument("--params", default=None, help="knee parameter TOML file (default: the packaged knee)")
-    sp.add_argument("--muscles", default=None, help="muscle TOML file (default: the packaged muscles)")
-    sp.add_argument("--patellofemoral", default=None, help="patellofemoral TOML file (default: packaged)")
-    sp.add_argument("--pad-distance", type=float, default=0.35, help="pad distance below the knee, m (default 0.35)")
+    COCONTRACTION.add(sp)
+    add_isometric_options(sp)
     sp.set_defaults(func=cmd_view)
 
 
 def _angles(args) -> np.ndarray:
-    from .cli import parse_angles
     from .experiments.isometric import MAX_FLEXION_DEG
     from .experiments.passive import check_flexion_angles
     if args.sweep is not None:
@@ -66,18 +64,15 @@ def _angles(args) -> np.ndarray:
 
 
 def cmd_view(args) -> int:
-    from .cli import EXIT_NOT_CONVERGED, _isometric_knee, _progress
     from .experiments.isometric import isometric_sweep
     from .isometric import IsometricTask
     from .outputs.viewer import KneeScene, summarize
     angles = _angles(args)
     if not 0.0 <= args.cocontraction <= 1.0:
         raise Knee3dError(f"--cocontraction must lie in [0, 1], got {args.cocontraction}")
-    knee = _isometric_knee(args)
-    bar, cb = _progress(len(angles), f"{args.task} states")
-    sweep = isometric_sweep(knee, IsometricTask(args.task, args.cocontraction), angles, progress=cb)
-    if bar is not None:
-        bar.close()
+    knee = isometric_knee(args)
+    with progress(len(angles), f"{args.task} states") as cb:
+        sweep = isometric_sweep(knee, IsometricTask(args.task, args.cocontraction), angles, progress=cb)
     good = [r for r in sweep.results if r.converged and r.state is not None]
     bad = [(a, r.message) for a, r in zip(angles, sweep.results) if not (r.converged and r.state is not None)]
     for a, message in bad:
@@ -93,7 +88,7 @@ def cmd_view(args) -> int:
     def draw(scene):
         return scene.show(good[0]) if args.sweep is None else scene.animate(good)
 
-    code = EXIT_NOT_CONVERGED if bad else 0
+    code = EXIT_NOT_CONVERGED if bad else EXIT_OK
     if args.serve:
         _serve(knee, draw, args)
         return code

@@ -118,7 +118,7 @@ def knee3d_poses(rng) -> list[tuple[str, str, np.ndarray]]:
                 add(f"laxity-{test}", a, r)
             else:
                 dropped.append(f"laxity-{test} {a:g} deg (unloaded pose {u.status})")
-    # the knee of ``knee3d sweep`` with its defaults (knee3d/cli.py _isometric_knee)
+    # the knee of ``knee3d sweep`` with its defaults (knee3d/cli_common.py isometric_knee)
     iso = IsometricKnee(params, load_muscle_set(None), load_patellofemoral(None), pad_distance_m=0.35)
     sweeps = {}
     for task in ("extension", "flexion"):
