@@ -108,6 +108,11 @@ class EquilibriumResult:
     load: TibialLoad = TibialLoad()
 
     @property
+    def z(self) -> np.ndarray:
+        """The problem's unknowns: the five free tibial coordinates."""
+        return self.q[FREE]
+
+    @property
     def flexion_moment_Nm(self) -> float:
         """Generalized force on the flexion coordinate: minus the moment the rig applies."""
         return float(self.state.generalized_force[FLEXION]) if self.state is not None else float("nan")

@@ -434,7 +434,9 @@ def solve_isometric(knee: IsometricKnee, task: IsometricTask, flexion_rad: float
 
     def try_unloaded(z_start):
         reduced = knee.unloaded_problem(problem, z_start)
-        sol = newton(reduced, data, reduced.z_from(knee.q_from_z(z_start, flexion_rad), np.zeros(4)), options)
+        lam = np.zeros(len(knee.model.multiplier_names))
+        lam[knee.model.multipliers("pad")] = z_start[14]
+        sol = newton(reduced, data, reduced.z_from(knee.q_from_z(z_start, flexion_rad), lam), options)
         if not sol.converged:
             return None
         z_u = np.zeros(N_UNKNOWNS)

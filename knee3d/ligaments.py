@@ -137,14 +137,14 @@ class LigamentSet:
         self.paths = PathSet(self.names, paths, wrap_objects)
         if reference_length is None:
             reference_length = self.paths.evaluate(_reference_state(), second_order=False).length
-            self.paths.reset()  # the reference pose's wrap solutions must not warm-start the solvers
         self.reference_length = np.asarray(reference_length, float)
         self.slack_length = self.reference_length / (1.0 + self.reference_strain)
 
-    def evaluate(self, state: KinematicState, derivatives: bool = True) -> LigamentState:
+    def evaluate(self, state: KinematicState, derivatives: bool = True, workspace=None) -> LigamentState:
         """Lengths, strains, tensions and the generalized force -sum T dL/dq (and, with
-        ``derivatives``, its exact q-derivative) at the configuration of ``state``."""
-        ev = self.paths.evaluate(state, second_order=derivatives)
+        ``derivatives``, its exact q-derivative) at the configuration of ``state``; ``workspace``:
+        the paths' buffers and warm starts (``paths.workspace()``; default: new, solved cold)."""
+        ev = self.paths.evaluate(state, second_order=derivatives, workspace=workspace)
         eps, T, dT, U = _blankevoort_kernel(ev.length, self.slack_length, self.stiffness, self.transition_strain)
         return LigamentState(ev.length, eps, T, dT, ev, float(U))
 

@@ -51,6 +51,7 @@ import numpy as np
 
 from .errors import ContactError
 from .kinematics import KinematicState, cross
+from .workspace import WarmStart
 from .patellar_facets import (DEFAULT_FILE, FACETS, FLAT_FILE, FacetSurface,  # noqa: F401  (re-exported)
                               PatellarLigament, PatellarStabilizer, PatellofemoralGeometry, _facet_into,
                               _in_convex_polygon, default_patellofemoral_path, flat_patellofemoral_path,
@@ -637,7 +638,6 @@ class PatellofemoralContact:
             keep = s.contains(T, Z)
             x, xu, _ = s.point_derivatives(T[keep], Z[keep])
             self._samples.append((np.stack([T[keep], Z[keep]], 1), x, self._outward(xu)))
-        self._warm: list[np.ndarray | None] = [None, None]  # (theta, z, u, v) per facet
         # constants of the compiled kernels (both grooves packed; samples and support rows by offsets)
         self._par = [s.kernel_parameters for s in self.grooves]
         self._par2 = np.array(self._par)
@@ -653,9 +653,9 @@ class PatellofemoralContact:
         self._outline_v = np.concatenate([np.array(f.outline_v_m, float) for f in geometry.facets])
         self._outline_off = np.cumsum([0] + [len(f.outline_u_m) for f in geometry.facets]).astype(np.int64)
 
-    def reset(self):
-        """Forget the warm start."""
-        self._warm = [None, None]
+    def workspace(self) -> WarmStart:
+        """The warm starts (theta, z, u, v) of the two facets' contact pairs (one per KneeData)."""
+        return WarmStart(2, 4)
 
     @staticmethod
     def _outward(xu):
@@ -663,7 +663,7 @@ class PatellofemoralContact:
         m = cross(xu[..., 1], xu[..., 0])
         return m / np.linalg.norm(m, axis=-1, keepdims=True)
 
-    def find_contact_points(self, normals: np.ndarray, max_iter: int = 40):
+    def find_contact_points(self, normals: np.ndarray, max_iter: int = 40, workspace: WarmStart | None = None):
         """Groove points (theta, z) whose outward normal is -n, per facet normal n (the contact of a
         plane with normal n): Newton from the warm start; if that fails or lands on a non-convex
         point, descent from the cold start (the deepest fitted sample), then Newton from it; a convex
@@ -671,9 +671,10 @@ class PatellofemoralContact:
         :func:`_pf_newton`.) The warm start's facet coordinates are kept."""
         us, total = [], 0
         normals = np.asarray(normals, float)
+        ws = self.workspace() if workspace is None else workspace
         for i in range(2):
             n = np.ascontiguousarray(normals[i])
-            warm = self._warm[i]
+            warm = ws.get(i)
             has_warm = warm is not None
             u_s, x_s, _ = self._samples[i]
             u, ok, it, last = _pf_find(self._par[i], n, np.array(warm[:2], float) if has_warm else np.zeros(2),
@@ -683,10 +684,12 @@ class PatellofemoralContact:
                 raise ContactError(f"{self.names[i]} patellofemoral contact point not found for facet normal "
                                    f"{_vec(n)}: Newton stopped at (theta, z) = {_vec(last)} after {total} iterations")
             us.append(u)
-        self._warm = [np.concatenate([u, w[2:] if w is not None else np.zeros(2)]) for u, w in zip(us, self._warm)]
+        for i, u in enumerate(us):
+            ws.set(i, np.concatenate([u, ws.values[i, 2:] if ws.known[i] else np.zeros(2)]))
         return np.array(us), total
 
-    def evaluate(self, state: KinematicState, derivatives: bool = True) -> PatellofemoralContactState:
+    def evaluate(self, state: KinematicState, derivatives: bool = True,
+                 workspace: WarmStart | None = None) -> PatellofemoralContactState:
         """Contact points, gaps and (exact) gap derivatives at the patellar pose of ``state``.
 
         Unknowns per facet s = (theta, z) of the groove point x and (u, v) of the facet point y;
@@ -702,8 +705,8 @@ class PatellofemoralContact:
         if derivatives and dJ is None:
             raise ContactError("patellofemoral d2g/dq2 needs the patella's jacobian_derivative "
                                "(compute the state with derivatives=True, patella=True)")
-        has_warm = np.array([w is not None for w in self._warm])
-        warm = np.array([w if w is not None else (0.0, 0.0, 0.0, 0.0) for w in self._warm], float)
+        ws = self.workspace() if workspace is None else workspace
+        has_warm, warm = ws.known.copy(), ws.values.copy()  # (kept as they were if a facet fails)
         (n, y, s, found, iters, last, x, gap, within, curv, dirs, dg, d2g, dx, fwithin) = _pf_state(
             body.rotation, body.translation, body.jacobian, dJ if derivatives else _NO_DJ, derivatives,
             self.facet_frames_body, self.facet_points_body, self.facet_curvatures, self._flat, self._par2, warm,
@@ -715,7 +718,8 @@ class PatellofemoralContact:
                 raise ContactError(f"{self.names[i]} patellofemoral contact point not found for facet normal "
                                    f"{_vec(n[i])}: Newton stopped at (theta, z, u, v) = {_vec(last[i])} after "
                                    f"{iters[:i + 1].sum()} iterations")
-        self._warm = [s[0].copy(), s[1].copy()]
+        ws.values[...] = s
+        ws.known[...] = True
         if not derivatives:
             dg = d2g = dx = None
         return PatellofemoralContactState(x, y, n, gap, s[:, :2].copy(), within, curv, dirs, curv[:, 0] > 0,
@@ -837,9 +841,10 @@ def seat_patella(contact: PatellofemoralContact, kinematics, q, flexion_ratio: f
     a_body = np.array(lig.patella_point_m)
     b_body = np.array(lig.tibia_point_m)
     res = np.inf
+    ws = contact.workspace()  # warm starts along this construction only
     for it in range(max_iter):
         st = kinematics.compute(q)
-        cs = contact.evaluate(st)
+        cs = contact.evaluate(st, workspace=ws)
         a = st.patella.points_to_world(a_body[None])[0]
         b = st.tibia.points_to_world(b_body[None])[0]
         L = float(np.linalg.norm(a - b))

@@ -29,7 +29,6 @@ them); the Python layer keeps the warm starts, the fallbacks and the error messa
 
 from __future__ import annotations
 
-import copy
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -449,7 +448,52 @@ def _evaluate_kernel(work, iwork, Rt, tt, Jt, dJt, Rp, tp, Jp, dJp, second_order
 
 
 _NO_JACOBIAN_DERIVATIVE = np.zeros((6, NQ, NQ))  # placeholder of the first-order kernels
-_UNSEEN = object()  # (a warm-start entry not yet mirrored in a PathSet's arrays)
+
+
+class PathWorkspace:
+    """The compiled kernels' two buffers of one PathSet (:func:`_carve`: constants, warm starts,
+    scratch; zeros where the kernels never write: structurally zero columns of dx, d2x, U, d2U)
+    and, as attributes, their views. The warm starts of the ellipsoid wraps are ``wth``, ``wp``,
+    ``wS`` and ``wk`` (wk = -1: none); ``snapshot``/``restore`` copy them."""
+
+    VIEWS = ("local", "wR0", "wc0", "wflt", "wth", "wp", "wS", "th_new", "S_new", "dx", "d2x", "u",
+             "U", "d2U", "lw", "gw", "hw", "body", "seg", "wint", "wk")
+    WARM = ("wth", "wp", "wS", "wk")
+
+    def __init__(self, constants, nw, N1):
+        m, ns = len(constants["local"]), len(constants["seg"])
+        nf, ni = _buffer_sizes(m, ns, nw, N1)
+        self.work, self.iwork = np.zeros(nf), np.zeros(ni, np.int64)
+        self.iwork[:_HEADER] = m, ns, nw, N1
+        self._bind()
+        for name, v in constants.items():
+            getattr(self, name)[...] = v
+        self.wk[:] = -1
+
+    def _bind(self):
+        views = _carve(self.work, self.iwork)
+        for name, v in zip(self.VIEWS, views):
+            setattr(self, name, v)
+
+    def snapshot(self):
+        return tuple(getattr(self, n).copy() for n in self.WARM)
+
+    def restore(self, snapshot) -> None:
+        for n, v in zip(self.WARM, snapshot):
+            getattr(self, n)[...] = v
+
+    def __deepcopy__(self, memo):
+        new = PathWorkspace.__new__(PathWorkspace)
+        new.work, new.iwork = self.work.copy(), self.iwork.copy()
+        new._bind()
+        return new
+
+    def __getstate__(self):
+        return {"work": self.work, "iwork": self.iwork}
+
+    def __setstate__(self, state):
+        self.work, self.iwork = state["work"], state["iwork"]
+        self._bind()
 
 
 class PathSet:
@@ -459,14 +503,10 @@ class PathSet:
     ``names``: one per path; ``paths``: objects with ``points`` (a sequence of
     :class:`~knee3d.path_parameters.PathPoint`) and ``wraps`` (a sequence of
     :class:`~knee3d.path_parameters.WrapAssignment`); ``wrap_objects``: the
-    :class:`~knee3d.path_parameters.WrapObject` s the wraps name. ``evaluate`` keeps per-wrap
-    scratch (the last ellipsoid solution, used as a warm start with a first-order predictor), so an
-    instance is not thread-safe; results do not depend on it beyond the solver tolerance.
-
-    Warm starts: ``_warm`` maps a wrapped segment (path, segment) to its last ellipsoid solution
-    {k, th, p, S}; the arrays are views of the instance's own arrays, which one compiled call per
-    ``evaluate`` (:func:`_evaluate_kernel`) reads and updates. Assigning ``_warm`` (``reset``,
-    ``IsometricKnee.set_warm_state``) or replacing an entry is picked up at the next ``evaluate``.
+    :class:`~knee3d.path_parameters.WrapObject` s the wraps name. A PathSet is constant: the
+    kernels' buffers (constants, scratch and the warm starts of the ellipsoid wraps: the last
+    solution, used with a first-order predictor) live in a :class:`PathWorkspace` (``workspace()``),
+    one per :class:`~knee3d.model.KneeData`; results do not depend on it beyond the solver tolerance.
     """
 
     def __init__(self, names, paths, wrap_objects=(), ellipsoid_chords: int = 32):
@@ -533,97 +573,39 @@ class PathSet:
                                wc0=np.array([w[6] for w in self._wraps], float).reshape(nw, 3))
         self._ell_wraps = [j for j, o in enumerate(objs) if o.kind == "ellipsoid"]
         self.uses_patella = bool(np.any(self._body == 2)) or bool(np.any(wint[:, _WI_BODY] == 2))
-        self._allocate()
-        self._warm = {}  # scratch: last ellipsoid-path solution per wrapped segment (warm start)
+        self._n_points = len(self._local)
 
-    _VIEWS = ("_local", "_wR0", "_wc0", "_wflt", "_wth", "_wp", "_wS", "_th_new", "_S_new", "_dx", "_d2x", "_u",
-              "_U", "_d2U", "_lw", "_gw", "_hw", "_body", "_seg", "_wint", "_wk")
-
-    def _allocate(self) -> None:
-        """The kernels' two buffers (:func:`_carve`: constants, warm starts, scratch; zeros where
-        the kernels never write: structurally zero columns of dx, d2x, U, d2U) and, as attributes,
-        their views."""
-        c = self._constants
-        m, ns, nw, N1 = len(c["local"]), len(c["seg"]), self._nw, self.ellipsoid_chords + 1
-        nf, ni = _buffer_sizes(m, ns, nw, N1)
-        self._work, self._iwork = np.zeros(nf), np.zeros(ni, np.int64)
-        self._iwork[:_HEADER] = m, ns, nw, N1
-        views = _carve(self._work, self._iwork)
-        assert sum(v.size for v in views[:17]) == nf and _HEADER + sum(v.size for v in views[17:]) == ni
-        for name, v in zip(self._VIEWS, views):
-            setattr(self, name, v)
-        for name, v in c.items():
-            getattr(self, "_" + name)[...] = v
-        self._wk[:] = -1
-
-    @property
-    def _warm(self) -> dict:
-        return self._warm_dict
-
-    @_warm.setter
-    def _warm(self, warm: dict) -> None:
-        self._warm_dict = warm
-        self._warm_seen = [_UNSEEN] * self._nw  # re-read at the next evaluate
-
-    def __getstate__(self):
-        """Pickle/deepcopy: without the buffers and their views; the warm starts as plain copies."""
-        state = {k: v for k, v in self.__dict__.items() if k not in self._VIEWS + ("_work", "_iwork", "_warm_seen")}
-        state["_warm_dict"] = copy.deepcopy(self._warm_dict)
-        return state
-
-    def __setstate__(self, state):
-        self.__dict__.update(state)
-        self._allocate()
-        self._warm = state["_warm_dict"]
-
-    def _sync_warm(self) -> None:
-        """Mirror the warm-start entries of ``_warm`` in the kernels' arrays (an entry is read once;
-        afterwards its arrays are views of them)."""
-        warm, seen, N1 = self._warm_dict, self._warm_seen, self.ellipsoid_chords + 1
-        for j in self._ell_wraps:
-            e = warm.get(self._wkey[j])
-            if e is seen[j]:
-                continue
-            th = None if e is None else e.get("th")
-            if th is not None and np.shape(th) == (N1, 2):
-                self._wth[j], self._wp[j], self._wS[j], self._wk[j] = th, e["p"], e["S"], int(e["k"])
-                e.update(th=self._wth[j], p=self._wp[j], S=self._wS[j])
-            else:
-                self._wk[j] = -1
-            seen[j] = e
-
-    def _store_warm(self, j, k, th, p, S) -> None:
-        self._wth[j], self._wp[j], self._wS[j], self._wk[j] = th, p, S, k
-        e = self._warm_dict.setdefault(self._wkey[j], {})
-        e.update(k=int(k), th=self._wth[j], p=self._wp[j], S=self._wS[j])
-        self._warm_seen[j] = e
+    def workspace(self) -> "PathWorkspace":
+        """New buffers for the kernels (constants copied in, no warm start)."""
+        return PathWorkspace(self._constants, self._nw, self.ellipsoid_chords + 1)
 
     def reset(self) -> None:
-        """Forget the wrap solvers' warm starts."""
-        self._warm = {}
+        """Nothing to forget: the warm starts live in the workspaces (kept for old callers)."""
 
     def _points(self, pts):
-        return _carve_points(pts, len(self._local), self._nw, self.ellipsoid_chords + 1)
+        return _carve_points(pts, self._n_points, self._nw, self.ellipsoid_chords + 1)
 
-    def _restart(self, state, pts) -> None:
+    def _restart(self, ws, state, pts) -> None:
         """After :func:`_evaluate_kernel` left ellipsoid problems unsolved: in wrap order, commit
         the solved ones' warm starts and solve the others by :func:`_ellipsoid_fallback` (raises
         WrapError, as :func:`_ellipsoid_solve`)."""
-        u, N = self._u, self.ellipsoid_chords
+        u, N = ws.u, self.ellipsoid_chords
         vertices = self._points(pts)[2]
         for j in np.flatnonzero(state >= WRAP_ELLIPSOID):
             if state[j] == WRAP_ELLIPSOID:
-                _ell_commit_one(j, u, self._wth, self._wp, self._wS, self._th_new, self._S_new)
+                _ell_commit_one(j, u, ws.wth, ws.wp, ws.wS, ws.th_new, ws.S_new)
                 continue
-            warm = self._wk[j] >= 0
-            k, th, self._lw[j], self._gw[j], self._hw[j], vertices[j], S = _ellipsoid_fallback(
-                u[j, 0], u[j, 1], self._wdims[j], N, self._wth[j].copy() if warm else None,
-                int(self._wk[j]) if warm else 0, self._wside[j])
-            self._store_warm(j, k, th, np.concatenate([u[j, 0], u[j, 1]]), S)
+            warm = ws.wk[j] >= 0
+            k, th, ws.lw[j], ws.gw[j], ws.hw[j], vertices[j], S = _ellipsoid_fallback(
+                u[j, 0], u[j, 1], self._wdims[j], N, ws.wth[j].copy() if warm else None,
+                int(ws.wk[j]) if warm else 0, self._wside[j])
+            ws.wth[j], ws.wp[j], ws.wS[j], ws.wk[j] = th, np.concatenate([u[j, 0], u[j, 1]]), S, k
             state[j] = WRAP_ELLIPSOID
 
-    def evaluate(self, state: KinematicState, second_order: bool = True) -> PathEvaluation:
-        """L (n,), dL/dq (n, 12) and (if ``second_order``) d2L/dq2 (n, 12, 12), exact."""
+    def evaluate(self, state: KinematicState, second_order: bool = True,
+                 workspace: "PathWorkspace | None" = None) -> PathEvaluation:
+        """L (n,), dL/dq (n, 12) and (if ``second_order``) d2L/dq2 (n, 12, 12), exact. ``workspace``:
+        the buffers and warm starts to use and update (default: new ones, the wraps solved cold)."""
         tib, pat = state.tibia, state.patella
         if second_order:
             dJt, dJp = tib.jacobian_derivative, pat.jacobian_derivative
@@ -634,19 +616,18 @@ class PathSet:
                                   "(compute the kinematics with derivatives=True, patella=True)")
         else:
             dJt = dJp = _NO_JACOBIAN_DERIVATIVE
-        self._sync_warm()
+        ws = self.workspace() if workspace is None else workspace
         n, nw = self._n, self._nw
         L = np.zeros(n)
         dL = np.zeros((n, NQ))
         d2L = np.zeros((n, NQ, NQ)) if second_order else np.zeros((1, NQ, NQ))
-        pts = np.empty(3 * (len(self._local) + 2 * nw + (self.ellipsoid_chords + 1) * nw))
+        pts = np.empty(3 * (self._n_points + 2 * nw + (self.ellipsoid_chords + 1) * nw))
         wstate = np.zeros(nw, np.int64)
         active = np.zeros(n, bool)
-        if _evaluate_kernel(self._work, self._iwork, tib.rotation, tib.translation, tib.jacobian, dJt, pat.rotation,
+        if _evaluate_kernel(ws.work, ws.iwork, tib.rotation, tib.translation, tib.jacobian, dJt, pat.rotation,
                             pat.translation, pat.jacobian, dJp, second_order, L, dL, d2L, pts, wstate, active):
-            self._restart(wstate, pts)
-            _finish_wraps(L, dL, d2L, self._wint, self._lw, self._gw, self._hw, self._U, self._d2U, wstate, active,
-                          second_order)
+            self._restart(ws, wstate, pts)
+            _finish_wraps(L, dL, d2L, ws.wint, ws.lw, ws.gw, ws.hw, ws.U, ws.d2U, wstate, active, second_order)
 
         def points():
             x, tangents, vertices = self._points(pts)

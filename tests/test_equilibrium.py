@@ -30,9 +30,10 @@ def test_solution_meets_tolerances_and_contact_conditions(knee, deg):
     assert r.converged, r.message
     assert np.all(np.abs(r.residual[:3]) <= opts.force_tol_N)
     assert np.all(np.abs(r.residual[3:]) <= opts.moment_tol_Nm)
-    # recompute independently at the returned pose
+    # recompute independently at the returned pose, with the inner solvers started cold (new data):
+    # the contact points are found again from scratch, so the residual agrees to their precision
     res, _, st = knee.residual(r.q[FREE], np.radians(deg), PRELOAD, derivatives=False)
-    np.testing.assert_allclose(res, r.residual, atol=1e-12)
+    np.testing.assert_allclose(res, r.residual, atol=1e-10)
     con = st.contact
     for i, surf in enumerate(knee.contact.femoral_surfaces):
         g = surf.gradient(con.femur_points[i])

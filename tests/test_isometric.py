@@ -224,7 +224,7 @@ def test_antagonist_homotopy_reaches_the_tasks_equilibrium(params):
     knee = IsometricKnee(params, apply_scales(base, x), load_patellofemoral())
     task, phi = IsometricTask("flexion"), np.radians(45.0)
     from knee3d.equilibrium import SolverOptions
-    plain = _activation_continuation(knee, task, phi, SolverOptions())
+    plain = _activation_continuation(knee, task, phi, SolverOptions(), knee.create_data())
     assert plain.converged
     res = antagonist_homotopy(knee, task, phi)
     assert res is not None and res.converged and res.task == task

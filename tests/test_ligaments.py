@@ -101,11 +101,13 @@ def test_generalized_force_is_minus_energy_gradient(knee, v):
     q = np.zeros(NQ)
     q[:6] = np.array(v) * np.array([0.004, 0.004, 0.004, 0.8, 0.08, 0.2]) + [0, 0, 0, 0.8, 0, 0]
 
+    ws = knee.ligaments.paths.workspace()  # one chain of warm starts, as a solver's evaluations
+
     def energy(y):
-        return knee.ligaments.evaluate(knee.kinematics.compute(y, False), False).energy
+        return knee.ligaments.evaluate(knee.kinematics.compute(y, False), False, workspace=ws).energy
 
     def tau(y):
-        s = knee.ligaments.evaluate(knee.kinematics.compute(y))
+        s = knee.ligaments.evaluate(knee.kinematics.compute(y), workspace=ws)
         return s.generalized_force, s.generalized_force_derivative
 
     t, dt = tau(q)

@@ -249,86 +249,89 @@ def test_batched_warm_solve_is_predictor_newton_and_derivatives():
 
 # ----------------------------------------------------------------------------------- warm-start bookkeeping
 
-def test_warm_dict_mirrors_the_last_solution(params, kinematics):
+def test_workspace_holds_the_last_solution(params, kinematics):
+    """The warm starts live in the workspace (the PathSet is constant): after an evaluate each
+    ellipsoid wrap's entry holds that pose's solution (k >= 0, its end points in ``wp``)."""
     ps = _ligament_paths(params)
+    ws = ps.workspace()
+    constants = copy.deepcopy(ps.__dict__.get("_constants"))
     for q in _poses():
-        ps.evaluate(kinematics.compute(q))
-    assert ps._warm, "the packaged ligaments wrap at these poses"
-    for j in ps._ell_wraps:
-        w = ps._warm.get(ps._wkey[j])
-        if w is None:
-            continue
-        assert set(w) == {"k", "th", "p", "S"} and isinstance(w["k"], int)
-        assert w["th"].shape == (33, 2) and w["S"].shape == (66, 6)
-        if np.array_equal(w["p"], np.concatenate(ps._u[j])):  # solved at the last pose: its end points
-            assert np.shares_memory(w["th"], ps._work)
+        ps.evaluate(kinematics.compute(q), workspace=ws)
+    assert ps._ell_wraps, "the packaged ligaments wrap over ellipsoids"
+    solved = [j for j in ps._ell_wraps if ws.wk[j] >= 0]
+    assert solved, "the packaged ligaments wrap at these poses"
+    for j in solved:
+        assert ws.wth[j].shape == (33, 2) and ws.wS[j].shape == (66, 6)
+    for k, v in constants.items():  # the PathSet itself did not change
+        assert np.array_equal(ps._constants[k], v)
 
 
 def test_snapshot_restore_and_pickle_reproduce_results(params, kinematics):
-    """Results depend on the warm starts only through them: restoring a snapshot of ``_warm`` (as
-    IsometricKnee.set_warm_state does), or unpickling a copy, gives the same numbers bit for bit."""
+    """Results depend on the warm starts only through the workspace: restoring a snapshot, or
+    unpickling or deep-copying a workspace, gives the same numbers bit for bit."""
     A, B, C = (kinematics.compute(q) for q in _poses()[1:4])
     ps = _ligament_paths(params)
-    ps.evaluate(A)
-    snap = copy.deepcopy(ps._warm)
-    twin = pickle.loads(pickle.dumps(ps))
-    rB = ps.evaluate(B)
-    ps.evaluate(C)
-    ps._warm = copy.deepcopy(snap)
-    assert _same(ps.evaluate(B), rB)
-    assert _same(twin.evaluate(B), rB)
-    assert _same(copy.deepcopy(twin).evaluate(C), twin.evaluate(C))
+    ws = ps.workspace()
+    ps.evaluate(A, workspace=ws)
+    snap = ws.snapshot()
+    frozen = pickle.dumps(ws)
+    twin = pickle.loads(frozen)
+    rB = ps.evaluate(B, workspace=ws)
+    ps.evaluate(C, workspace=ws)
+    ws.restore(snap)
+    assert _same(ps.evaluate(B, workspace=ws), rB)
+    assert _same(ps.evaluate(B, workspace=twin), rB)
+    assert _same(ps.evaluate(C, workspace=copy.deepcopy(twin)), ps.evaluate(C, workspace=twin))
+    assert _same(pickle.loads(pickle.dumps(ps)).evaluate(B, workspace=pickle.loads(frozen)), rB)
 
 
-def test_replaced_or_emptied_entries_are_read(params, kinematics):
-    """An entry replaced in ``_warm`` is used at the next evaluate: emptied, the segment is solved
-    from the cold start (as by a fresh instance); from another pose's solution, the predictor and
-    Newton (or the restart) reach the same path."""
+def test_cold_and_far_starts_reach_the_same_paths(params, kinematics):
+    """Without a workspace a segment is solved from the cold start (as in a fresh one); from
+    another pose's solution (restored), the predictor and Newton (or the restart) reach the same
+    path, to the solver's tolerance."""
     states = [kinematics.compute(q) for q in _poses()]
     ps = _ligament_paths(params)
-    ps.evaluate(states[2])
-    keys = list(ps._warm)
-    far = copy.deepcopy(ps._warm)  # the solution at 40 deg
-    ps.evaluate(states[0])
-    ps._warm[keys[0]] = {}
-    path = keys[0][0]
-    a, b = ps.evaluate(states[1]), _ligament_paths(params).evaluate(states[1])
-    assert a.length[path] == b.length[path] and np.array_equal(a.hessian[path], b.hessian[path])
-    for key in keys:
-        ps._warm[key] = copy.deepcopy(far[key])
-    twin = _ligament_paths(params)
-    twin._warm = copy.deepcopy(far)
-    a = ps.evaluate(states[1])
-    assert _same(a, twin.evaluate(states[1]))  # the replaced entries were the starts
-    np.testing.assert_allclose(a.length, b.length, rtol=0, atol=1e-10)  # (a far start: solver tolerance)
+    ws = ps.workspace()
+    ps.evaluate(states[2], workspace=ws)
+    far = ws.snapshot()  # the solution at 40 deg
+    cold = ps.evaluate(states[1])
+    assert _same(cold, ps.evaluate(states[1], workspace=ps.workspace()))
+    ws.restore(far)
+    a = ps.evaluate(states[1], workspace=ws)
+    twin = ps.workspace()
+    twin.restore(far)
+    assert _same(a, ps.evaluate(states[1], workspace=twin))  # the restored entries were the starts
+    np.testing.assert_allclose(a.length, cold.length, rtol=0, atol=1e-10)  # (a far start: solver tolerance)
 
 
 def test_restart_after_a_failed_warm_newton(params, kinematics):
     """A warm start that Newton cannot use (vertices 0.5 rad off: the first step exceeds 0.3 rad)
-    is restarted (damped solver, cold starts) and lands on the fresh instance's path; the warm
-    entry then holds the new solution."""
+    is restarted (damped solver, cold starts) and lands on the cold path; the workspace then
+    holds the new solution."""
     st = kinematics.compute(_poses()[2])
     ps = _ligament_paths(params)
-    ref = ps.evaluate(st)
-    solved = {key: w["th"].copy() for key, w in ps._warm.items()}
-    for w in ps._warm.values():
-        w["th"] = w["th"] + 0.5  # (a replaced array: picked up once the entry is re-read)
-    ps._warm = dict(ps._warm)
-    a = ps.evaluate(st)
+    ws = ps.workspace()
+    ref = ps.evaluate(st, workspace=ws)
+    solved = {j: ws.wth[j].copy() for j in ps._ell_wraps if ws.wk[j] >= 0}
+    assert solved
+    for j in solved:
+        ws.wth[j] += 0.5
+    a = ps.evaluate(st, workspace=ws)
     np.testing.assert_allclose(a.length, ref.length, rtol=0, atol=1e-12)
     np.testing.assert_allclose(a.jacobian, ref.jacobian, rtol=0, atol=1e-9)
-    for key, th in solved.items():  # the entries hold the restarted solutions, as the kernels' arrays
-        w = ps._warm[key]
-        assert np.abs(w["th"] - th).max() < 1e-6 and np.shares_memory(w["th"], ps._work)
-    b = ps.evaluate(st)  # warm again from them
+    for j, th in solved.items():  # the entries hold the restarted solutions
+        assert np.abs(ws.wth[j] - th).max() < 1e-6
+    b = ps.evaluate(st, workspace=ws)  # warm again from them
     np.testing.assert_allclose(b.length, ref.length, rtol=0, atol=1e-12)
 
 
 def test_first_and_second_order_evaluations_agree(params, kinematics):
     ps = _ligament_paths(params)
     st = kinematics.compute(_poses()[3])
-    ps.evaluate(st)
-    a, b = ps.evaluate(st), ps.evaluate(st, second_order=False)  # (b: one more Newton step from a)
+    ws = ps.workspace()
+    ps.evaluate(st, workspace=ws)
+    a = ps.evaluate(st, workspace=ws)
+    b = ps.evaluate(st, second_order=False, workspace=ws)  # (b: one more Newton step from a)
     np.testing.assert_allclose(b.length, a.length, rtol=1e-14)
     np.testing.assert_allclose(b.jacobian, a.jacobian, rtol=0, atol=1e-12)
     assert b.hessian is None and a.hessian.shape == (len(ps.names), NQ, NQ)

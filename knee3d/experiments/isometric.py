@@ -62,7 +62,7 @@ def _start(knee: IsometricKnee, task: IsometricTask, flexion_rad: float) -> np.n
 
 
 
-def _force_guess(knee, z, flexion_rad, activation, data):
+def _force_guess(knee, z, flexion_rad, activation, data=None):
     """Contact, ligament and pad forces that best balance tibia and patella at the pose of ``z``
     (the residual is linear in them): scaled linear least squares, lambda and T kept >= 0."""
     z = z.copy()
@@ -126,7 +126,8 @@ def antagonist_homotopy(knee: IsometricKnee, task: IsometricTask, flexion_rad: f
     return replace(res, message=f"{res.message} (reached by antagonist homotopy from activation {steps[0]})")
 
 
-def _activation_continuation(knee, task, flexion_rad, options, data):
+def _activation_continuation(knee, task, flexion_rad, options, data=None):
+    data = knee.create_data() if data is None else data
     try:
         z = _start(knee, task, flexion_rad)
         act = knee.task_activation(task, flexion_rad)
