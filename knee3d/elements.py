@@ -55,10 +55,19 @@ def path_accumulate_kernel(T, dT, dL, d2L, tau, dtau, derivatives):
             dtau[i, j] -= s
 
 
-def _add_wrench(acc: Accumulator, body, x, f, df, dx, moment, dmoment, derivatives, scale=1.0):
-    tau, dtau = wrench_kernel(body.jacobian, body.jacobian_derivative if derivatives else _NO_DJ, x, f, df, dx,
-                              moment, dmoment, derivatives)
-    return tau, dtau
+@_jit
+def wrench_into_kernel(J, dJ, x, f, df, dx, moment, dmoment, derivatives, tau, dtau):
+    """tau += J^T W and (with ``derivatives``) dtau += d(J^T W)/dq (:func:`wrench_kernel`), in place;
+    returns the element's own tau."""
+    t, dt = wrench_kernel(J, dJ, x, f, df, dx, moment, dmoment, derivatives)
+    n = t.shape[0]
+    for k in range(n):
+        tau[k] += t[k]
+    if derivatives:
+        for k in range(n):
+            for j in range(n):
+                dtau[k, j] += dt[k, j]
+    return t
 
 
 _NO_DJ = np.zeros((6, 12, 12))
@@ -170,13 +179,11 @@ class TibiofemoralContact(ForceElement):
         tib = kin.tibia
         con = self.contact.evaluate(tib, derivatives, details=False, workspace=workspace)
         if derivatives:
-            tau, dtau = wrench_kernel(tib.jacobian, tib.jacobian_derivative, con.femur_points, con.forces_on_tibia,
-                                      con.dforces_dq, con.dpoints_dq, _ZERO3, _ZERO3N, True)
-            acc.dtau_dq += dtau
+            wrench_into_kernel(tib.jacobian, tib.jacobian_derivative, con.femur_points, con.forces_on_tibia,
+                               con.dforces_dq, con.dpoints_dq, _ZERO3, _ZERO3N, True, acc.tau, acc.dtau_dq)
         else:
-            tau, _ = wrench_kernel(tib.jacobian, _NO_DJ, con.femur_points, con.forces_on_tibia, _NO_D3, _NO_D3,
-                                   _ZERO3, _ZERO3N, False)
-        acc.tau += tau
+            wrench_into_kernel(tib.jacobian, _NO_DJ, con.femur_points, con.forces_on_tibia, _NO_D3, _NO_D3,
+                               _ZERO3, _ZERO3N, False, acc.tau, acc.dtau_dq)
         return con
 
     def columns(self, con) -> dict:
@@ -222,14 +229,18 @@ class Gravity(ForceElement):
         b = kin.body(self.body)
         x = (b.rotation @ self.com_body + b.translation)[None]
         f = (self.mass_kg * np.asarray(g, float))[None]
-        if derivatives:
-            tau, dtau = wrench_kernel(b.jacobian, b.jacobian_derivative, x, f, np.zeros((1, 3, acc.tau.size)),
-                                      point_jacobians_kernel(x, b.jacobian), _ZERO3, _ZERO3N, True)
-            acc.dtau_dq += dtau
-        else:
-            tau, _ = wrench_kernel(b.jacobian, _NO_DJ, x, f, _NO_D3, _NO_D3, _ZERO3, _ZERO3N, False)
-        acc.tau += tau
+        tau = _gravity_into_kernel(b.jacobian, b.jacobian_derivative if derivatives else _NO_DJ, x, f, derivatives,
+                                   acc.tau, acc.dtau_dq)
         return PointForceEvaluation(x[0], f[0], tau)
+
+
+@_jit
+def _gravity_into_kernel(J, dJ, x, f, derivatives, tau, dtau):
+    """A weight f at the body point x (its position moves with the body; the force is constant)."""
+    nq = J.shape[1]
+    dx = point_jacobians_kernel(x, J) if derivatives else np.zeros((1, 3, nq))
+    return wrench_into_kernel(J, dJ, x, f, np.zeros((1, 3, nq)), dx, np.zeros(3), np.zeros((3, nq)), derivatives,
+                              tau, dtau)
 
 
 class TibialRigLoad(ForceElement):
@@ -260,12 +271,11 @@ class TibialRigLoad(ForceElement):
         if derivatives:
             df = (load.anterior_force_N * de + load.compression_N * dy)[None]
             dmoment = load.varus_moment_Nm * de + load.internal_moment_Nm * dy
-            tau, dtau = wrench_kernel(J, tib.jacobian_derivative, t[None], f, df, point_jacobians_kernel(t[None], J),
-                                      moment, dmoment, True)
-            acc.dtau_dq += dtau
+            tau = wrench_into_kernel(J, tib.jacobian_derivative, t[None], f, df, point_jacobians_kernel(t[None], J),
+                                     moment, dmoment, True, acc.tau, acc.dtau_dq)
         else:
-            tau, _ = wrench_kernel(J, _NO_DJ, t[None], f, _NO_D3, _NO_D3, moment, _ZERO3N, False)
-        acc.tau += tau
+            tau = wrench_into_kernel(J, _NO_DJ, t[None], f, _NO_D3, _NO_D3, moment, _ZERO3N, False, acc.tau,
+                                     acc.dtau_dq)
         return PointForceEvaluation(t.copy(), f[0], tau)
 
 
@@ -306,6 +316,23 @@ def _two_point_unit_kernel(Jt, dJt, Jp, dJp, xt, xa, derivatives):
     return L, grad, gt + gp, dgt + dgp
 
 
+@_jit
+def _patellar_ligament_into(Jt, dJt, Jp, dJp, xt, xa, derivatives, T, length, m, e, tau, dtau, G_out, h, dh):
+    """Writes G (column m), h (row e), dh/dq and adds T G, T dG/dq (in place); returns L."""
+    L, grad, G, dG = _two_point_unit_kernel(Jt, dJt, Jp, dJp, xt, xa, derivatives)
+    nq = G.shape[0]
+    for k in range(nq):
+        G_out[k, m] = G[k]
+        tau[k] += T * G[k]
+    h[e] = KAPPA_LENGTH * (L - length)
+    if derivatives:
+        for k in range(nq):
+            dh[e, k] = KAPPA_LENGTH * grad[k]
+            for j in range(nq):
+                dtau[k, j] += T * dG[k, j]
+    return L
+
+
 class PatellarLigament(ConstraintElement):
     """Inextensible patellar ligament from the tibial tuberosity to the patellar apex, of length
     ``length_m``: multiplier T (N, tension), equation kappa (|x_tuberosity - x_apex| - L) = 0
@@ -326,15 +353,10 @@ class PatellarLigament(ConstraintElement):
         xa = (pat.rotation @ self.apex + pat.translation)[None]
         dJt = tib.jacobian_derivative if derivatives else _NO_DJ
         dJp = pat.jacobian_derivative if derivatives else _NO_DJ
-        L, grad, G, dG = _two_point_unit_kernel(tib.jacobian, dJt, pat.jacobian, dJp, xt, xa, derivatives)
-        T = multipliers[0]
-        acc.unit_force[:, m] = G
-        acc.tau += T * G
-        acc.constraint[e] = KAPPA_LENGTH * (L - self.length_m)
-        if derivatives:
-            acc.dtau_dq += T * dG
-            acc.dconstraint_dq[e] = KAPPA_LENGTH * grad
-        return PatellarLigamentEvaluation(float(T), float(L), xt[0], xa[0])
+        T = float(multipliers[0])
+        L = _patellar_ligament_into(tib.jacobian, dJt, pat.jacobian, dJp, xt, xa, derivatives, T, self.length_m, m, e,
+                                    acc.tau, acc.dtau_dq, acc.unit_force, acc.constraint, acc.dconstraint_dq)
+        return PatellarLigamentEvaluation(T, float(L), xt[0], xa[0])
 
     def columns(self, ev) -> dict:
         return {"patellar_ligament_N": ev.tension_N}
@@ -346,6 +368,30 @@ class PatellarLigamentEvaluation:
     length_m: float
     tuberosity: np.ndarray
     apex: np.ndarray
+
+
+_NO_D2G = np.zeros((2, 12, 12))
+
+
+@_jit
+def _facets_into(gap, dgap, d2gap, lam, derivatives, m, e, tau, dtau, G, h, dh, dh_dlam):
+    """The facets' G = dg/dq (columns m, m+1), their Fischer-Burmeister rows (e, e+1) and the forces
+    lambda dg/dq with derivative lambda d2g/dq2, in place."""
+    nq = dgap.shape[1]
+    for c in range(2):
+        a = KAPPA_GAP * gap[c]
+        root = np.sqrt(a * a + lam[c] * lam[c] + 2 * FB_SMOOTHING_N ** 2)
+        h[e + c] = a + lam[c] - root
+        for k in range(nq):
+            G[k, m + c] = dgap[c, k]
+            tau[k] += lam[c] * dgap[c, k]
+        if derivatives:
+            dphi_da = 1 - a / root
+            for k in range(nq):
+                dh[e + c, k] = dphi_da * KAPPA_GAP * dgap[c, k]
+                for j in range(nq):
+                    dtau[k, j] += lam[c] * d2gap[c, k, j]
+            dh_dlam[e + c, m + c] = 1 - lam[c] / root
 
 
 class PatellofemoralFacets(ConstraintElement):
@@ -373,18 +419,10 @@ class PatellofemoralFacets(ConstraintElement):
             dgap = -(pf.normals @ Jp[:3] + np.cross(pf.groove_points, pf.normals) @ Jp[3:])
         else:
             dgap = pf.dgap_dq
-        lam = multipliers
-        acc.unit_force[:, m:m + 2] = dgap.T
-        acc.tau += lam @ dgap
-        a = KAPPA_GAP * pf.gap
-        root = np.sqrt(a * a + lam * lam + 2 * FB_SMOOTHING_N ** 2)
-        acc.constraint[e:e + 2] = a + lam - root
-        if derivatives:
-            acc.dtau_dq += lam[0] * pf.d2gap_dq2[0] + lam[1] * pf.d2gap_dq2[1]
-            acc.dconstraint_dq[e:e + 2] = ((1 - a / root) * KAPPA_GAP)[:, None] * dgap
-            acc.dconstraint_dmultiplier[e, m] = 1 - lam[0] / root[0]
-            acc.dconstraint_dmultiplier[e + 1, m + 1] = 1 - lam[1] / root[1]
-        return FacetEvaluation(pf, np.array(lam, float))
+        lam = np.array(multipliers, float)
+        _facets_into(pf.gap, dgap, pf.d2gap_dq2 if derivatives else _NO_D2G, lam, derivatives, m, e, acc.tau,
+                     acc.dtau_dq, acc.unit_force, acc.constraint, acc.dconstraint_dq, acc.dconstraint_dmultiplier)
+        return FacetEvaluation(pf, lam)
 
     def columns(self, ev) -> dict:
         names = self.contact.names
@@ -431,6 +469,19 @@ def _pad_unit_kernel(Rt, tt, Jt, dJt, pad_body, derivatives):
     return x[0], e[0], G, dG
 
 
+@_jit
+def _pad_into(Rt, tt, Jt, dJt, pad_body, derivatives, P, m, tau, dtau, G_out):
+    x, e, G, dG = _pad_unit_kernel(Rt, tt, Jt, dJt, pad_body, derivatives)
+    nq = G.shape[0]
+    for k in range(nq):
+        G_out[k, m] = G[k]
+        tau[k] += P * G[k]
+        if derivatives:
+            for j in range(nq):
+                dtau[k, j] += P * dG[k, j]
+    return x, e, G
+
+
 class PadReaction(ConstraintElement):
     """The dynamometer pad at ``pad_point_m`` (tibial frame): multiplier P (N; > 0 pushes the shank
     anteriorly, resisting flexion), along e perpendicular to the shank in the sagittal plane. It has
@@ -445,15 +496,11 @@ class PadReaction(ConstraintElement):
 
     def add_constraint(self, kin, multipliers, inputs, workspace, acc, m, e, derivatives):
         tib = kin.tibia
-        x, d, G, dG = _pad_unit_kernel(tib.rotation, tib.translation, tib.jacobian,
-                                       tib.jacobian_derivative if derivatives else _NO_DJ, self.pad_point_m,
-                                       derivatives)
-        P = multipliers[0]
-        acc.unit_force[:, m] = G
-        acc.tau += P * G
-        if derivatives:
-            acc.dtau_dq += P * dG
-        return PadEvaluation(float(P), x, d, G)
+        P = float(multipliers[0])
+        x, d, G = _pad_into(tib.rotation, tib.translation, tib.jacobian,
+                            tib.jacobian_derivative if derivatives else _NO_DJ, self.pad_point_m, derivatives, P, m,
+                            acc.tau, acc.dtau_dq, acc.unit_force)
+        return PadEvaluation(P, x, d, G)
 
 
 @dataclass

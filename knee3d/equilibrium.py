@@ -137,15 +137,18 @@ class PassiveKnee:
             TibialRigLoad("rig_load"),
             Gravity("gravity", self.kinematics, "tibia"),
         ], name="passive knee")
+        self._template = EquilibriumProblem(self.model, TIBIA_FREE, {"tibia_flexion": 0.0},
+                                            inputs={"load": TibialLoad(), "gravity": None},
+                                            moment_scale_m={"tibia": MOMENT_SCALE_M}, name="passive equilibrium")
 
     def create_data(self) -> KneeData:
         return self.model.create_data()
 
     def problem(self, flexion_rad: float, load: TibialLoad = TibialLoad(), gravity=None) -> EquilibriumProblem:
         """The passive equilibrium at ``flexion_rad`` under ``load`` (and ``gravity``, m/s^2, or none)."""
-        return EquilibriumProblem(self.model, TIBIA_FREE, {"tibia_flexion": float(flexion_rad)},
-                                  inputs={"load": load, "gravity": gravity}, moment_scale_m={"tibia": MOMENT_SCALE_M},
-                                  name=f"passive equilibrium at {np.degrees(flexion_rad):.2f} deg")
+        p = self._template.with_prescribed(tibia_flexion=float(flexion_rad))
+        p.inputs = {"load": load, "gravity": gravity}
+        return p
 
     def evaluate(self, q, load: TibialLoad = TibialLoad(), gravity=None, derivatives: bool = True,
                  details: bool = True, data: KneeData | None = None) -> KneeState:

@@ -178,7 +178,13 @@ class IsometricKnee:
             Gravity("gravity", self.kinematics, "tibia", self.gravity),
         ], name="isometric knee")
         self.free_coordinates = tuple(n for n in self.model.coordinate_names if n != "tibia_flexion")
-        self.scale = self.problem(0.0, np.zeros(len(self.muscle_names))).merit_scale
+        self._template = EquilibriumProblem(self.model, self.free_coordinates, {"tibia_flexion": 0.0},
+                                            balanced=self.model.coordinate_names,
+                                            inputs={"activation": np.zeros(len(self.muscle_names)),
+                                                    "gravity": self.gravity},
+                                            moment_scale_m=MOMENT_SCALE_M, recoverable=RECOVERABLE,
+                                            name="isometric equilibrium")
+        self.scale = self._template.merit_scale
 
     def create_data(self) -> KneeData:
         return self.model.create_data()
@@ -193,12 +199,12 @@ class IsometricKnee:
                              _paths=(self.paths, self._neither_paths))
 
     def problem(self, flexion_rad: float, activation) -> EquilibriumProblem:
-        """The isometric equilibrium at ``flexion_rad`` with the muscles at ``activation``."""
-        return EquilibriumProblem(self.model, self.free_coordinates, {"tibia_flexion": float(flexion_rad)},
-                                  balanced=self.model.coordinate_names,
-                                  inputs={"activation": np.asarray(activation, float), "gravity": self.gravity},
-                                  moment_scale_m=MOMENT_SCALE_M, recoverable=RECOVERABLE,
-                                  name=f"isometric equilibrium at {np.degrees(flexion_rad):.2f} deg")
+        """The isometric equilibrium at ``flexion_rad`` with the muscles at ``activation`` (a copy of one
+        problem built with the knee: free every coordinate but the tibial flexion, all twelve rows
+        balanced, every multiplier and constraint equation)."""
+        p = self._template.with_prescribed(tibia_flexion=float(flexion_rad))
+        p.inputs = {"activation": np.asarray(activation, float), "gravity": self.gravity}
+        return p
 
     @staticmethod
     def unloaded_problem(problem: EquilibriumProblem, z) -> EquilibriumProblem:
@@ -290,7 +296,7 @@ class IsometricKnee:
 
     # ------------------------------------------------------------------------------------------
     def converged(self, r, opts: SolverOptions) -> bool:
-        return self.problem(0.0, np.zeros(len(self.muscle_names))).converged(r, opts)
+        return self._template.converged(r, opts)
 
 
 SLACK_FORCE_N = 1e-6  # = the force tolerance: a quadriceps head below it is slack

@@ -222,6 +222,11 @@ class EquilibriumProblem(Problem):
                                             if b.kind == "translation"] + [np.zeros(0, np.int64)])
         self._rotation = np.concatenate([np.arange(b.start, b.start + b.size) for b in self.unknown_blocks
                                          if b.kind == "rotation"] + [np.zeros(0, np.int64)])
+        nq, nm = model.nq, len(model.multiplier_names)
+        rows, eqs, mi = self.balanced, self.equation_index, self.multiplier_index
+        # flat indices of the Jacobian's four blocks in the accumulator's arrays (taken once)
+        self._take = ((rows[:, None] * nq + self.free[None, :]).ravel(), (rows[:, None] * nm + mi[None, :]).ravel(),
+                      (eqs[:, None] * nq + self.free[None, :]).ravel(), (eqs[:, None] * nm + mi[None, :]).ravel())
         self._force_rows = [b.slice for b in self.equation_blocks if b.kind == "force"]
         self._moment_rows = [b.slice for b in self.equation_blocks if b.kind == "moment"]
         self._constraint_rows = [(b.slice, b.tolerance) for b in self.equation_blocks if b.kind == "constraint"]
@@ -323,11 +328,19 @@ class EquilibriumProblem(Problem):
         return new
 
     def with_prescribed(self, **values) -> "EquilibriumProblem":
+        """The same problem with prescribed coordinates at other values (a cheap copy)."""
         new = self._copy()
         new.prescribed = {**self.prescribed, **values}
         new.q_template = self.q_template.copy()
         for n, v in values.items():
+            if n not in self.prescribed:
+                raise Knee3dError(f"{self.name}: {n!r} is not a prescribed coordinate")
             new.q_template[self.model.coordinate(n)] = v
+        return new
+
+    def renamed(self, name: str) -> "EquilibriumProblem":
+        new = self._copy()
+        new.name = name
         return new
 
     def _copy(self):
@@ -370,11 +383,15 @@ class EquilibriumProblem(Problem):
         J = None
         if derivatives:
             J = np.empty((self.n_equations, self.n_unknowns))
-            nb, nf, mi = len(rows), self.n_free, self.multiplier_index
-            J[:nb, :nf] = acc.dtau_dq[np.ix_(rows, self.free)]
-            J[:nb, nf:] = acc.unit_force[np.ix_(rows, mi)]
-            J[nb:, :nf] = acc.dconstraint_dq[np.ix_(eqs, self.free)]
-            J[nb:, nf:] = acc.dconstraint_dmultiplier[np.ix_(eqs, mi)]
+            nb, nf, ne, nm = len(rows), self.n_free, len(eqs), self.n_unknowns - self.n_free
+            t0, t1, t2, t3 = self._take
+            J[:nb, :nf] = acc.dtau_dq.take(t0).reshape(nb, nf)
+            if nm:
+                J[:nb, nf:] = acc.unit_force.take(t1).reshape(nb, nm)
+            if ne:
+                J[nb:, :nf] = acc.dconstraint_dq.take(t2).reshape(ne, nf)
+                if nm:
+                    J[nb:, nf:] = acc.dconstraint_dmultiplier.take(t3).reshape(ne, nm)
         return Evaluation(z, q, lam, kin, acc, r, J)
 
     def converged(self, r, options: SolverOptions) -> bool:
