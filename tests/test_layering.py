@@ -10,8 +10,8 @@ import knee3d
 PKG = Path(knee3d.__file__).parent
 LAYER = {"errors": 0, "path_parameters": 1, "parameters": 1, "muscle_parameters": 1, "strand_parameters": 1,
          "surfaces": 2, "kinematics": 2, "paths": 2, "path_segments": 2, "wrap_cylinder": 2, "wrap_ellipsoid": 2, "banded": 2,
-         "ligaments": 3, "contact": 3, "muscles": 3, "muscle_curves": 3, "patellofemoral": 3, "hill": 3, "trochlea": 3, "patellar_facets": 3, "equilibrium": 4, "isometric": 4, "experiments": 5, "outputs": 6, "cli": 7, "cli_view": 7, "cli_sensitivity": 7,
-         "__init__": 8, "__main__": 8}
+         "ligaments": 3, "contact": 3, "muscles": 3, "muscle_curves": 3, "patellofemoral": 3, "hill": 3, "trochlea": 3, "patellar_facets": 3, "equilibrium": 4, "isometric": 4, "experiments": 5, "outputs": 6, "cli_common": 7, "cli_view": 8, "cli_sensitivity": 8, "cli": 9,
+         "__init__": 10, "__main__": 10}
 
 
 def _layer(module: str) -> int:
