@@ -31,7 +31,7 @@ from knee3d.experiments.passive import laxity, passive_path
 from knee3d.experiments.restraints import restraint_table
 from knee3d.isometric import EXTENSORS, IsometricKnee, IsometricTask
 from knee3d.muscle_parameters import load_muscle_set
-from knee3d.outputs.plots import _pyplot, _save
+from knee3d.outputs.plots import pyplot, save_figure
 from knee3d.parameters import default_parameter_path, load_parameters
 from knee3d.patellofemoral import load_patellofemoral
 
@@ -102,7 +102,7 @@ def main():
     args = ap.parse_args()
     step = 15 if args.quick else 5
     OUT.mkdir(parents=True, exist_ok=True)
-    plt = _pyplot()
+    plt = pyplot()
     numbers = {}
 
     # ------------------------------------------------------------------ passive knees
@@ -134,7 +134,7 @@ def main():
     axs[0, 0].legend(fontsize=7)
     fig.suptitle("Laxity against the pooled cadaver data (fitted: all but external rotation for 12 bundles; "
                  "all six for 13)", fontsize=10)
-    _save(plt, fig, OUT / "validation-laxity.png")
+    save_figure(fig, OUT / "validation-laxity.png")
 
     # restraint shares (of the applied load, as the sectioning studies report them)
     fig, axs = plt.subplots(2, 2, figsize=(12, 8))
@@ -178,7 +178,7 @@ def main():
             axs[0, 1].plot([30, 90], [float(r["value"])] * 2, "k*", ms=10, label="PCL, Butler et al. 1980")
     fig.suptitle("Which structure restrains the load: model (lines) and robotic / sectioning studies (bands: "
                  "Ball et al. 2020, range over 0-90 deg; stars: Butler et al. 1980)", fontsize=10)
-    _save(plt, fig, OUT / "validation-restraint.png")
+    save_figure(fig, OUT / "validation-restraint.png")
     for label, tag in (("12 bundles (default)", "12"), ("13 bundles (+PFL)", "13")):
         rest = passive[label][2]
 
@@ -211,7 +211,7 @@ def main():
             ax.plot(lax_angles, T[:, [names.index(m) for m in members]].sum(axis=1), ls, lw=2.5, color=c,
                     label=f"{'ACL' if t == 'anterior' else 'PCL'} total, {label}")
         style(ax, f"cruciate forces under a {LOADS[t]:g} N {t} drawer (+20 N preload)", ylabel="N", legend=6, ncol=2)
-    _save(plt, fig, OUT / "validation-cruciates.png")
+    save_figure(fig, OUT / "validation-cruciates.png")
     knee, lax, _, _ = passive["12 bundles (default)"]
     names = knee.ligaments.names
     T = {t: np.array([r.state.ligaments.tensions for r in lax[t].loaded]) for t in ("anterior", "posterior")}
@@ -238,7 +238,7 @@ def main():
     axs[2].plot(x, y, "k--", label="Walker et al. 1988")
     for ax, t in zip(axs, ("internal rotation (deg)", "AP translation of the tibial origin (mm)", "adduction (deg)")):
         style(ax, f"passive path: {t}")
-    _save(plt, fig, OUT / "validation-passive-path.png")
+    save_figure(fig, OUT / "validation-passive-path.png")
     for label, tag in (("12 bundles (default)", ""), ("13 bundles (+PFL)", "_13")):
         q = np.array([r.q for r in passive[label][3].results])
         for a in (30, 90):
@@ -253,7 +253,7 @@ def main():
             ax.plot(path_angles, 100 * e[:, i], label=n)
         ax.axhline(0, color="k", lw=0.8)
         style(ax, f"bundle strain along the passive path, {label}", ylabel="strain (%)", ncol=3)
-    _save(plt, fig, OUT / "validation-strains.png")
+    save_figure(fig, OUT / "validation-strains.png")
     for label, (knee, _, _, path) in passive.items():
         e = np.array([r.state.ligaments.strains for r in path.results])
         numbers[f"passive path, largest strain per bundle, {label} (%)"] = dict(
@@ -306,7 +306,7 @@ def main():
     axs[1].set_title("patellofemoral contact force / quadriceps force")
     for ax in axs:
         style(ax)
-    _save(plt, fig, OUT / "validation-patellofemoral.png")
+    save_figure(fig, OUT / "validation-patellofemoral.png")
     for pf_label, tag in (("curved facets", "CURVED"), ("flat facets (Kim)", "FLAT")):
         Q, PL, PF, *_ = ext_arrays(iso[pf_label]["extension"])
         r = PL / Q
@@ -335,7 +335,7 @@ def main():
                 ax.plot(x, y, mk, ms=5, label=f"in vivo dynamic MRI, {cond} (OpenSim JAM)")
     for ax, t in zip(axs, ("patellar flexion (deg)", "patellar lateral tilt (deg)", "patellar lateral shift (mm)")):
         style(ax, t, xlabel="knee flexion (deg)", legend=6)
-    _save(plt, fig, OUT / "validation-patellar-kinematics.png")
+    save_figure(fig, OUT / "validation-patellar-kinematics.png")
 
     fig, axs = plt.subplots(1, 3, figsize=(15, 4.3))
     for pf_label, sw in iso.items():
@@ -359,7 +359,7 @@ def main():
     axs[2].set_title("medial share of the tibiofemoral force (%)")
     for ax in axs:
         style(ax, legend=6)
-    _save(plt, fig, OUT / "validation-tibial-loaded.png")
+    save_figure(fig, OUT / "validation-tibial-loaded.png")
     *_, ir, ap = ext_arrays(iso["curved facets"]["extension"])
     numbers["IR_EXT0"], numbers["IR_EXT90"] = f"{ir[0]:+.1f}", f"{ir[-1]:+.1f}"
     numbers["AP_EXT0"], numbers["AP_EXT90"] = f"{ap[0]:+.1f}", f"{ap[-1]:+.1f}"
@@ -382,7 +382,7 @@ def main():
             c, ls = STYLE[pf_label]
             ax.plot(iso_angles, [r.torque_Nm for r in sw[task].results], ls, color=c, label=f"knee3d, {pf_label}")
         style(ax, f"maximum isometric {task}", ylabel="N m")
-    _save(plt, fig, OUT / "validation-torque.png")
+    save_figure(fig, OUT / "validation-torque.png")
 
     for k, v in numbers.items():
         print(f"{k}: {v}")

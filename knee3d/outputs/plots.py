@@ -7,7 +7,8 @@ from pathlib import Path
 import numpy as np
 
 
-def _pyplot():
+def pyplot():
+    """matplotlib.pyplot on the off-screen Agg backend (imported on first use)."""
     try:
         import matplotlib
     except ImportError as exc:  # pragma: no cover - matplotlib is a dependency
@@ -25,7 +26,7 @@ def _bundle_names(rows) -> list:
 def plot_laxity(result, path, targets=None, names=None):
     """Laxity against flexion, the bundles that carry the load, and experimental targets; ``names``:
     the knee's bundle names (default Kim's 12)."""
-    plt = _pyplot()
+    plt = pyplot()
     fig, (ax, ax2) = plt.subplots(1, 2, figsize=(11, 4.2))
     t = result.test
     ax.plot(result.flexion_deg, result.displacement, "o-", color="C0", label="knee3d")
@@ -51,12 +52,12 @@ def plot_laxity(result, path, targets=None, names=None):
     ax2.set_title("ligament forces under the load")
     ax2.legend(fontsize=7, ncol=2)
     ax2.grid(alpha=0.3)
-    return _save(plt, fig, path)
+    return save_figure(fig, path)
 
 
 def plot_passive(rows, path):
     """Passive path: coupled tibial motions, ligament and contact forces against flexion."""
-    plt = _pyplot()
+    plt = pyplot()
     f = np.array([r["flexion_deg"] for r in rows], float)
     fig, axs = plt.subplots(1, 3, figsize=(15, 4.2))
     ax = axs[0]
@@ -85,13 +86,13 @@ def plot_passive(rows, path):
     ax.set_ylabel("N")
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
-    return _save(plt, fig, path)
+    return save_figure(fig, path)
 
 
 def plot_calibration(res, path, targets=None, before=None, after=None):
     """Model laxity before and after calibration against every target (fitted tests in black,
     predicted-only tests in grey)."""
-    plt = _pyplot()
+    plt = pyplot()
     from ..experiments.passive import LAXITY_TESTS
     if targets is None:
         targets, before, after = res.targets, res.model_before, res.model_after
@@ -114,7 +115,7 @@ def plot_calibration(res, path, targets=None, before=None, after=None):
         ax.set_ylabel(LAXITY_TESTS[test].displacement_unit)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
-    return _save(plt, fig, path, dpi=110)
+    return save_figure(fig, path, dpi=110)
 
 
 def _col(rows, key):
@@ -129,10 +130,11 @@ def _torque_axes(ax, task):
     ax.legend(fontsize=8)
 
 
-def _save(plt, fig, path, dpi=120):
+def save_figure(fig, path, dpi=120) -> Path:
+    """Lay out ``fig``, write it to ``path`` and close it; returns the path."""
     fig.tight_layout()
     fig.savefig(path, dpi=dpi)
-    plt.close(fig)
+    pyplot().close(fig)
     return Path(path)
 
 
@@ -144,7 +146,7 @@ def _human_band(ax, t):
 
 def plot_torque(tables: dict, targets, path):
     """Torque-angle curves of the sweeps against the human mean +- 1 SD (Anderson et al. 2007)."""
-    plt = _pyplot()
+    plt = pyplot()
     fig, axs = plt.subplots(1, len(tables), figsize=(5.5 * len(tables), 4.2), squeeze=False)
     for ax, (task, rows) in zip(axs[0], tables.items()):
         f = _col(rows, "flexion_deg")
@@ -154,12 +156,12 @@ def plot_torque(tables: dict, targets, path):
         if (~ok).any():
             ax.plot(f[~ok], np.zeros((~ok).sum()), "x", color="C3", label="not converged")
         _torque_axes(ax, task)
-    return _save(plt, fig, path)
+    return save_figure(fig, path)
 
 
 def plot_sweep_forces(tables: dict, path):
     """Per task: muscle forces, contact forces, cruciate bundles, collateral/capsule bundles."""
-    plt = _pyplot()
+    plt = pyplot()
     groups = [
         ("muscle forces (N)", [k for k in tables[next(iter(tables))][0] if k.startswith("mus_") and k.endswith("_N")]),
         ("contact and patellar ligament forces (N)", ["tf_medial_N", "tf_lateral_N", "tf_total_N", "pf_medial_N",
@@ -181,16 +183,16 @@ def plot_sweep_forces(tables: dict, path):
             ax.set_xlabel("flexion (deg)")
             ax.grid(alpha=0.3)
             ax.legend(fontsize=7, ncol=2)
-    return _save(plt, fig, path, dpi=110)
+    return save_figure(fig, path, dpi=110)
 
 
 def plot_muscle_calibration(res, path):
     """Torque-angle curves before and after the muscle calibration, against the human data."""
-    plt = _pyplot()
+    plt = pyplot()
     fig, axs = plt.subplots(1, 2, figsize=(11, 4.2))
     for ax, task in zip(axs, ("extension", "flexion")):
         _human_band(ax, res.targets[task])
         ax.plot(res.angles, res.before[task], "o--", color="C1", label="start (Lenhart 2015)")
         ax.plot(res.angles, res.after[task], "o-", color="C0", label="calibrated")
         _torque_axes(ax, task)
-    return _save(plt, fig, path)
+    return save_figure(fig, path)

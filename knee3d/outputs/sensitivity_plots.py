@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .plots import _pyplot, _save
+from .plots import pyplot, save_figure
 
 PANELS_PER_FIGURE = 6
 TOP = 14  # parameters shown per bar panel (the rest are smaller)
@@ -41,7 +41,7 @@ def _by_output(rows):
 
 
 def _figures(groups, stem, draw, width=5.6, height=4.4):
-    plt = _pyplot()
+    plt = pyplot()
     names = list(groups)
     paths = []
     for f in range(math.ceil(len(names) / PANELS_PER_FIGURE)):
@@ -63,7 +63,7 @@ def _figures(groups, stem, draw, width=5.6, height=4.4):
             if status != "ok" and not str(status).startswith("ok"):
                 ax.text(0.01, -0.16, _wrap(status, 90), fontsize=6.5, transform=ax.transAxes, va="top")
         path = Path(f"{stem}.png" if f == 0 else f"{stem}-{f + 1}.png")
-        paths.append(_save(plt, fig, path))
+        paths.append(save_figure(fig, path))
     return paths
 
 
