@@ -12,16 +12,13 @@ pennation angle in degrees (``pennation_angle_at_optimal_deg``). A change is a c
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass, field, fields, replace
-from importlib import resources
 from pathlib import Path
 
 from .errors import ParameterError
-from .parameters import packaged_file
-from .path_parameters import (BODIES, QUADRANTS, PathPoint, WrapAssignment, WrapObject,  # noqa: F401
-                              check_keys, check_number, check_vector, field_error, parse_wrap_object,
-                              validate_path)
+from .path_parameters import PathPoint, WrapAssignment, WrapObject, parse_path, parse_wrap_object, validate_path
+from .toml_io import (check_choice, check_keys, check_number, check_table, data_file, field_error, packaged_file,
+                      read_toml)
 
 MUSCLE_NAMES = ("RF", "VMED", "VINT", "VLAT", "BFSH", "BFLH", "TEN", "MEM",
                 "GASLAT", "GASMED", "GRA", "SAR", "TFL")
@@ -77,21 +74,13 @@ class HillConstants:
     def __post_init__(self):
         """Validation naming the field: a known curve family, finite numbers, minimum_activation in
         [0, 1), active_minimum_value >= 0, every other constant > 0."""
-        if self.curves not in CURVES:
-            raise ParameterError(f"hill.curves: must be one of {CURVES}, got {self.curves!r}")
+        check_choice(self.curves, CURVES, None, "hill.curves")
         for f in fields(self):
-            if f.name == "curves":
-                continue
-            v = getattr(self, f.name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-                raise ParameterError(f"hill.{f.name}: must be a finite number, got {v!r}")
-            if f.name in ("minimum_activation", "active_minimum_value"):
-                if v < 0:
-                    raise ParameterError(f"hill.{f.name}: must be >= 0, got {v!r}")
-            elif v <= 0:
-                raise ParameterError(f"hill.{f.name}: must be > 0, got {v!r}")
+            if f.name != "curves":
+                nonneg = f.name in ("minimum_activation", "active_minimum_value")
+                check_number(getattr(self, f.name), None, f"hill.{f.name}", positive=not nonneg, nonneg=nonneg)
         if self.minimum_activation >= 1.0:
-            raise ParameterError(f"hill.minimum_activation: must be < 1, got {self.minimum_activation!r}")
+            raise field_error(None, "hill.minimum_activation", f"must be < 1, got {self.minimum_activation!r}")
 
 
 @dataclass(frozen=True)
@@ -133,11 +122,11 @@ class MuscleSet:
 
 def base_muscle_file() -> Path:
     """The uncalibrated Lenhart 2015 muscles (the start of ``knee3d calibrate-muscles``)."""
-    return Path(str(resources.files("knee3d") / "data" / "muscles-lenhart2015-base.toml"))
+    return data_file("muscles-lenhart2015-base.toml")
 
 
 def default_muscle_file() -> Path:
-    return Path(str(resources.files("knee3d") / "data" / "muscles.toml"))
+    return data_file("muscles.toml")
 
 
 def _validate_muscle(m: MuscleParameters, src: str, wraps: dict):
@@ -160,24 +149,9 @@ _MUSCLE_REQUIRED = _MUSCLE_KEYS - {"opensim_name", "wraps", "passive_strain_at_o
 
 def _parse_muscle(name: str, t: dict, src: str) -> MuscleParameters:
     where = f"muscles.{name}"
+    check_table(t, src, where)
     check_keys(t, _MUSCLE_KEYS, _MUSCLE_REQUIRED, src, where)
-    points = []
-    if not isinstance(t["points"], list):
-        raise field_error(src, f"{where}.points", "expected an array of tables")
-    for i, p in enumerate(t["points"]):
-        pw = f"{where}.points[{i}]"
-        if not isinstance(p, dict):
-            raise field_error(src, pw, "expected a table {name, body, location}")
-        check_keys(p, {"name", "body", "location"}, {"body", "location"}, src, pw)
-        points.append(PathPoint(str(p.get("name", f"{name}-P{i + 1}")), p["body"],
-                                check_vector(p["location"], src, f"{pw}.location")))
-    wraps = []
-    for i, a in enumerate(t.get("wraps", [])):
-        aw = f"{where}.wraps[{i}]"
-        if not isinstance(a, dict):
-            raise field_error(src, aw, "expected a table {object, segment}")
-        check_keys(a, {"object", "segment"}, {"object", "segment"}, src, aw)
-        wraps.append(WrapAssignment(a["object"], a["segment"]))
+    points, wraps = parse_path(t, name, src, where)
     return MuscleParameters(
         name=name,
         max_isometric_force=check_number(t["max_isometric_force"], src, f"{where}.max_isometric_force", positive=True),
@@ -185,7 +159,7 @@ def _parse_muscle(name: str, t: dict, src: str) -> MuscleParameters:
         tendon_slack_length=check_number(t["tendon_slack_length"], src, f"{where}.tendon_slack_length", positive=True),
         pennation_angle_at_optimal=math.radians(check_number(
             t["pennation_angle_at_optimal_deg"], src, f"{where}.pennation_angle_at_optimal_deg", nonneg=True)),
-        points=tuple(points), wraps=tuple(wraps), opensim_name=str(t.get("opensim_name", "")),
+        points=points, wraps=wraps, opensim_name=str(t.get("opensim_name", "")),
         passive_strain_at_one_norm_force=check_number(
             t["passive_strain_at_one_norm_force"], src, f"{where}.passive_strain_at_one_norm_force", positive=True)
         if "passive_strain_at_one_norm_force" in t else None,
@@ -202,11 +176,8 @@ _HILL_KEYS = {"thelen2003": _HILL_COMMON | {"active_force_length_width", "passiv
 def _parse_hill(h: dict, src: str) -> HillConstants:
     """[hill]: ``curves`` (default thelen2003, the files before 2026-12-14), that family's constants,
     and an optional ``minimum_activation`` in [0, 1)."""
-    if not isinstance(h, dict):
-        raise field_error(src, "hill", "expected a table")
-    curves = h.get("curves", "thelen2003")
-    if curves not in CURVES:
-        raise field_error(src, "hill.curves", f"must be one of {CURVES}, got {curves!r}")
+    check_table(h, src, "hill")
+    curves = check_choice(h.get("curves", "thelen2003"), CURVES, src, "hill.curves")
     keys = _HILL_KEYS[curves]
     check_keys(h, keys | {"curves", "minimum_activation"}, keys, src, "hill")
     values = {k: check_number(h[k], src, f"hill.{k}") for k in keys | ({"minimum_activation"} & set(h))}
@@ -224,13 +195,7 @@ def load_muscle_set(path: str | Path | None = None) -> MuscleSet:
     """
     p = default_muscle_file() if path is None else packaged_file(path)
     src = str(p)
-    try:
-        with open(p, "rb") as fh:
-            data = tomllib.load(fh)
-    except OSError as exc:
-        raise ParameterError(f"{src}: cannot read muscle file: {exc}") from exc
-    except tomllib.TOMLDecodeError as exc:
-        raise ParameterError(f"{src}: invalid TOML: {exc}") from exc
+    _, data = read_toml(p, "muscle file")
     check_keys(data, {"source", "shank", "hill", "wrap_objects", "muscles"}, {"muscles", "hill"}, src, "top level")
 
     hill = _parse_hill(data["hill"], src)
@@ -239,9 +204,10 @@ def load_muscle_set(path: str | Path | None = None) -> MuscleSet:
         raise field_error(src, "shank", "the shank's mass and centre of mass belong to the knee parameter file "
                    "([shank] of default.toml), not to the muscle file")
 
-    wraps = {name: parse_wrap_object(name, t, src) for name, t in data.get("wrap_objects", {}).items()}
+    wraps = {name: parse_wrap_object(name, t, src)
+             for name, t in check_table(data.get("wrap_objects", {}), src, "wrap_objects").items()}
 
-    table = data["muscles"]
+    table = check_table(data["muscles"], src, "muscles")
     unknown = set(table) - set(MUSCLE_NAMES)
     if unknown:
         raise field_error(src, "muscles", f"unknown muscle(s) {sorted(unknown)}; valid names: {', '.join(MUSCLE_NAMES)}")

@@ -4,8 +4,8 @@ The packaged default is ``knee3d/data/default.toml``; it is the output of
 ``knee3d calibrate-ligaments`` run on ``knee3d/data/lenhart2015-base.toml`` (the uncalibrated knee
 assembled from Lenhart et al. 2015), and every number carries its source in a TOML comment.
 Loading validates every field and raises :class:`~knee3d.errors.ParameterError` naming the field
-and the file. A perturbed knee is a copy: ``params.with_value("ligaments.aAC.stiffness", 5e3)``
-(``dataclasses.replace`` underneath).
+and the file (the checks of :mod:`knee3d.toml_io`, shared by every loader). A perturbed knee is a
+copy: ``params.with_value("ligaments.aAC.stiffness", 5e3)`` (``dataclasses.replace`` underneath).
 
 Units: SI inside (m, N, Pa, rad). The file uses the same units, except angles in degrees (keys
 ending in ``_deg``).
@@ -16,13 +16,13 @@ from __future__ import annotations
 import dataclasses
 import math
 import re
-import tomllib
 from dataclasses import dataclass, field
-from importlib import resources
 from pathlib import Path
 
-from .errors import ParameterError
 from .path_parameters import parse_wrap_object
+# TomlTable, packaged_file and read_toml live in toml_io; they are also importable from here for the
+# patellofemoral loader (patellar_facets.py) until it imports them from toml_io
+from .toml_io import TomlTable, check_table, data_file, field_error, packaged_file, read_toml
 
 # Kim's (1998) 12 bundles, the default knee's; a knee file may hold others too (e.g. the posterolateral
 # corner PFL of the 13-bundle knee), in its own order
@@ -230,22 +230,11 @@ def _replace_path(obj, parts, value, path):
 # ----------------------------------------------------------------------------------------------
 
 def default_parameter_path() -> Path:
-    return Path(str(resources.files("knee3d") / "data" / DEFAULT_FILE))
+    return data_file(DEFAULT_FILE)
 
 
 def base_parameter_path() -> Path:
-    return Path(str(resources.files("knee3d") / "data" / BASE_FILE))
-
-
-def packaged_file(path: str | Path) -> Path:
-    """``path`` itself, or, when no such file exists and it is a bare name, the packaged data file of
-    that name (``default-13`` or ``default-13.toml`` -> ``knee3d/data/default-13.toml``), so that the
-    shipped alternatives can be named on the command line."""
-    p = Path(path)
-    if p.exists() or p.parent != Path("."):
-        return p
-    packaged = Path(str(resources.files("knee3d") / "data" / (p.name if p.suffix == ".toml" else f"{p.name}.toml")))
-    return packaged if packaged.exists() else p
+    return data_file(BASE_FILE)
 
 
 def load_parameters(path: str | Path | None = None) -> KneeParameters:
@@ -262,74 +251,6 @@ def load_parameters(path: str | Path | None = None) -> KneeParameters:
     return params
 
 
-def read_toml(path: Path, what: str) -> tuple[str, dict]:
-    """(text, parsed tables) of a TOML file; a ParameterError naming the file if it cannot be read
-    or parsed (``what``: e.g. "parameter file", for the message)."""
-    try:
-        text = Path(path).read_text()
-    except OSError as exc:
-        raise ParameterError(f"{path}: cannot read {what} ({exc.strerror})") from None
-    try:
-        return text, tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ParameterError(f"{path}: not valid TOML: {exc}") from None
-
-
-class TomlTable:
-    """Pops keys from a TOML table and complains about what is missing, wrong or unknown (shared by
-    the knee and patellofemoral loaders)."""
-
-    def __init__(self, raw, name, where):
-        if not isinstance(raw, dict):
-            raise ParameterError(f"{where}: [{name}] must be a table")
-        self.raw, self.name, self.where = dict(raw), name, where
-
-    def _err(self, key, msg):
-        return ParameterError(f"{self.where}: {self.name}.{key}: {msg}")
-
-    def number(self, key, default=None, positive=False):
-        if key not in self.raw:
-            if default is not None:
-                return float(default)
-            raise self._err(key, "missing")
-        v = self.raw.pop(key)
-        if isinstance(v, bool) or not isinstance(v, (int, float)):
-            raise self._err(key, f"must be a number, got {v!r}")
-        v = float(v)
-        if not math.isfinite(v):
-            raise self._err(key, f"must be finite, got {v}")
-        if positive and not v > 0:
-            raise self._err(key, f"must be positive, got {v}")
-        return v
-
-    def vector(self, key, n=3):
-        if key not in self.raw:
-            raise self._err(key, "missing")
-        v = self.raw.pop(key)
-        if not isinstance(v, list) or len(v) != n:
-            raise self._err(key, f"must be a list of {n} numbers, got {v!r}")
-        out = []
-        for x in v:
-            if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(float(x)):
-                raise self._err(key, f"must hold {n} finite numbers, got {v!r}")
-            out.append(float(x))
-        return tuple(out)
-
-    def table(self, key):
-        if key not in self.raw:
-            raise self._err(key, "missing table")
-        return TomlTable(self.raw.pop(key), f"{self.name}.{key}" if self.name else key, self.where)
-
-    def done(self):
-        if self.raw:
-            key = sorted(self.raw)[0]
-            hint = ""
-            m = re.match(r"(.*)_(mm|cm|kN|MPa|GPa|rad|deg)$", key)
-            if m:
-                hint = " (units are fixed by the key name: SI, angles in _deg)"
-            raise self._err(key, f"unknown key{hint}")
-
-
 def _from_dict(raw: dict, where: str) -> KneeParameters:
     top = TomlTable(raw, "", where)
     top.raw.pop("meta", None)
@@ -338,28 +259,21 @@ def _from_dict(raw: dict, where: str) -> KneeParameters:
     law_t.done()
     ligs_t = top.table("ligaments")
     if not ligs_t.raw:
-        raise ParameterError(f"{where}: ligaments: no bundle (Kim's knee has {', '.join(LIGAMENT_NAMES)})")
+        raise field_error(where, "ligaments", f"no bundle (Kim's knee has {', '.join(LIGAMENT_NAMES)})")
     ligaments = []
     for name in list(ligs_t.raw):  # in file order
         t = ligs_t.table(name)
-        wrap = t.raw.pop("wrap", "")
-        if not isinstance(wrap, str):
-            raise ParameterError(f"{where}: ligaments.{name}.wrap: must be the name of a wrap object, got {wrap!r}")
+        wrap = t.text("wrap", "", what="the name of a wrap object")
         ligaments.append(Ligament(name, t.number("stiffness"), t.number("reference_strain"),
                                   t.vector("femur_point_m"), t.vector("tibia_point_m"), wrap))
         t.done()
-    wraps_raw = top.raw.pop("wrap_objects", {})
-    if not isinstance(wraps_raw, dict):
-        raise ParameterError(f"{where}: [wrap_objects] must be a table")
+    wraps_raw = check_table(top.raw.pop("wrap_objects", {}), where, "wrap_objects")
     wrap_objects = tuple(parse_wrap_object(n, w, where) for n, w in wraps_raw.items())
     contact, condyles, plateaus = {}, {}, {}
     c_t, f_t, p_t = top.table("contact"), top.table("condyles"), top.table("plateaus")
     for comp in COMPARTMENTS:
         t = c_t.table(comp)
-        layer_law = t.raw.pop("layer_law", "linear")
-        if layer_law not in LAYER_LAWS:
-            raise ParameterError(f"{where}: contact.{comp}.layer_law: must be one of {', '.join(LAYER_LAWS)}, "
-                                 f"got {layer_law!r}")
+        layer_law = t.choice("layer_law", LAYER_LAWS, "linear")
         contact[comp] = ContactCompartment(t.number("youngs_modulus"), t.number("poissons_ratio"),
                                            t.number("layer_thickness"), layer_law)
         t.done()
@@ -382,7 +296,7 @@ def _from_dict(raw: dict, where: str) -> KneeParameters:
 
 def _validate(p: KneeParameters, where: str) -> None:
     def bad(path, msg):
-        raise ParameterError(f"{where}: {path}: {msg}")
+        raise field_error(where, path, msg)
 
     def finite(path, v):
         vals = v if isinstance(v, tuple) else (v,)

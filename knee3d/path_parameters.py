@@ -1,13 +1,13 @@
 """Path geometry parameters shared by muscles and ligaments: fixed points on the bodies, wrap
 surfaces (OpenSim's WrapCylinder and WrapEllipsoid properties) and which segment wraps over which,
-with their TOML readers and validation (errors name the file and the field)."""
+with their TOML readers and validation (the checks of :mod:`knee3d.toml_io`: errors name the file and
+the field)."""
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
-from .errors import ParameterError
+from .toml_io import check_keys, check_number, check_table, check_tables, check_vector, field_error
 
 BODIES = ("femur", "tibia", "patella")
 QUADRANTS = ("all", "x", "-x", "+x", "y", "-y", "+y")  # a cylinder's (about its axis z)
@@ -51,36 +51,22 @@ class WrapAssignment:
     segment: int
 
 
-def field_error(src: str, where: str, msg: str) -> ParameterError:
-    return ParameterError(f"{src}: {where}: {msg}")
-
-
-def check_keys(table: dict, allowed: set, required: set, src: str, where: str):
-    unknown = set(table) - allowed
-    if unknown:
-        raise field_error(src, where, f"unknown key(s) {sorted(unknown)}; allowed: {sorted(allowed)}")
-    missing = required - set(table)
-    if missing:
-        raise field_error(src, where, f"missing key(s) {sorted(missing)}")
-
-
-def check_number(value, src: str, where: str, positive: bool = False, nonneg: bool = False) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise field_error(src, where, f"expected a number, got {value!r}")
-    x = float(value)
-    if not math.isfinite(x):
-        raise field_error(src, where, f"must be finite, got {x!r}")
-    if positive and x <= 0.0:
-        raise field_error(src, where, f"must be > 0, got {x!r}")
-    if nonneg and x < 0.0:
-        raise field_error(src, where, f"must be >= 0, got {x!r}")
-    return x
-
-
-def check_vector(value, src: str, where: str, positive: bool = False) -> tuple[float, float, float]:
-    if not isinstance(value, (list, tuple)) or len(value) != 3:
-        raise field_error(src, where, f"expected 3 numbers, got {value!r}")
-    return tuple(check_number(v, src, f"{where}[{i}]", positive=positive) for i, v in enumerate(value))
+def parse_path(t: dict, name: str, src: str, where: str) -> tuple[tuple[PathPoint, ...], tuple[WrapAssignment, ...]]:
+    """The ``points`` (an array of tables {name, body, location}; a point without a name is
+    ``<name>-P<i+1>``) and ``wraps`` (an array of tables {object, segment}, optional) of the path table
+    ``t`` of muscle or strand ``name``; ``where`` names the table in messages (e.g. ``muscles.RF``).
+    :func:`validate_path` checks them against the bodies and wrap objects."""
+    points = []
+    for i, p in enumerate(check_tables(t["points"], src, f"{where}.points")):
+        pw = f"{where}.points[{i}]"
+        check_keys(p, {"name", "body", "location"}, {"body", "location"}, src, pw)
+        points.append(PathPoint(str(p.get("name", f"{name}-P{i + 1}")), p["body"],
+                                check_vector(p["location"], src, f"{pw}.location")))
+    wraps = []
+    for i, a in enumerate(check_tables(t.get("wraps", []), src, f"{where}.wraps")):
+        check_keys(a, {"object", "segment"}, {"object", "segment"}, src, f"{where}.wraps[{i}]")
+        wraps.append(WrapAssignment(a["object"], a["segment"]))
+    return tuple(points), tuple(wraps)
 
 
 def validate_path(points, wraps, objects: dict, src: str, where: str) -> None:
@@ -106,6 +92,7 @@ def validate_path(points, wraps, objects: dict, src: str, where: str) -> None:
 
 def parse_wrap_object(name: str, t: dict, src: str) -> WrapObject:
     where = f"wrap_objects.{name}"
+    check_table(t, src, where)
     common = {"kind", "body", "translation", "xyz_body_rotation", "quadrant"}
     kind = t.get("kind")
     if kind == "cylinder":

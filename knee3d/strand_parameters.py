@@ -11,14 +11,11 @@ themselves, with the source's own slack lengths: the mechanics the lumped bundle
 
 from __future__ import annotations
 
-import tomllib
 from dataclasses import dataclass
-from importlib import resources
 from pathlib import Path
 
-from .errors import ParameterError
-from .path_parameters import (PathPoint, WrapAssignment, check_keys, check_number, check_vector, field_error,
-                              parse_wrap_object, validate_path)
+from .path_parameters import parse_path, parse_wrap_object, validate_path
+from .toml_io import check_keys, check_number, check_table, data_file, read_toml
 
 STRAND_FILE = "ligament-strands-lenhart2015.toml"
 PATELLOFEMORAL_GROUPS = ("PT", "mPFL", "lPFL")
@@ -69,41 +66,29 @@ class StrandSet:
 
 
 def default_strand_file() -> Path:
-    return Path(str(resources.files("knee3d") / "data" / STRAND_FILE))
+    return data_file(STRAND_FILE)
 
 
 def load_strands(path: str | Path | None = None) -> StrandSet:
     """Load and validate a strand file (the packaged Lenhart 2015 strands when ``path`` is None)."""
     p = default_strand_file() if path is None else Path(path)
     src = str(p)
-    try:
-        data = tomllib.loads(p.read_text())
-    except OSError as exc:
-        raise ParameterError(f"{src}: cannot read strand file ({exc.strerror})") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ParameterError(f"{src}: not valid TOML: {exc}") from None
+    _, data = read_toml(p, "strand file")
     check_keys(data, {"source", "wrap_objects", "strands"}, {"source", "strands"}, src, "top level")
-    et = check_number(data["source"].get("transition_strain"), src, "source.transition_strain", positive=True)
-    objects = {n: parse_wrap_object(n, t, src) for n, t in data.get("wrap_objects", {}).items()}
+    et = check_number(check_table(data["source"], src, "source").get("transition_strain"), src,
+                      "source.transition_strain", positive=True)
+    objects = {n: parse_wrap_object(n, t, src)
+               for n, t in check_table(data.get("wrap_objects", {}), src, "wrap_objects").items()}
     strands = []
-    for name, t in data["strands"].items():
+    for name, t in check_table(data["strands"], src, "strands").items():
         where = f"strands.{name}"
+        check_table(t, src, where)
         check_keys(t, {"group", "bundle", "stiffness", "slack_length_m", "points", "wraps"},
                    {"group", "bundle", "stiffness", "slack_length_m", "points"}, src, where)
-        points = []
-        for i, pt in enumerate(t["points"]):
-            if not isinstance(pt, dict):
-                raise field_error(src, f"{where}.points[{i}]", "expected a table {name, body, location}")
-            check_keys(pt, {"name", "body", "location"}, {"body", "location"}, src, f"{where}.points[{i}]")
-            points.append(PathPoint(str(pt.get("name", f"{name}-P{i + 1}")), pt["body"],
-                                    check_vector(pt["location"], src, f"{where}.points[{i}].location")))
-        wraps = []
-        for i, a in enumerate(t.get("wraps", [])):
-            check_keys(a, {"object", "segment"}, {"object", "segment"}, src, f"{where}.wraps[{i}]")
-            wraps.append(WrapAssignment(a["object"], a["segment"]))
+        points, wraps = parse_path(t, name, src, where)
         validate_path(points, wraps, objects, src, where)
         strands.append(Strand(name, str(t["group"]), str(t["bundle"]),
                               check_number(t["stiffness"], src, f"{where}.stiffness", positive=True),
                               check_number(t["slack_length_m"], src, f"{where}.slack_length_m", positive=True),
-                              tuple(points), tuple(wraps)))
+                              points, wraps))
     return StrandSet(tuple(strands), tuple(objects.values()), et, src)

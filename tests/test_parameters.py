@@ -132,3 +132,52 @@ def test_bad_bundle_and_bad_toml(tmp_path):
         load_parameters(p)
     with pytest.raises(ParameterError, match="cannot read"):
         load_parameters(tmp_path / "nope.toml")
+
+
+# ---------------------------------------------------------------------------------- one validator
+
+def test_one_validator_for_every_loader():
+    """TOML is parsed in knee3d/toml_io.py only: every loader reads and checks through it."""
+    import ast
+    from pathlib import Path
+
+    import knee3d
+    pkg = Path(knee3d.__file__).parent
+    parsers = []
+    for path in pkg.rglob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = ([a.name for a in node.names] if isinstance(node, ast.Import)
+                     else [node.module] if isinstance(node, ast.ImportFrom) else [])
+            if "tomllib" in names:
+                parsers.append(str(path.relative_to(pkg)))
+    assert parsers == ["toml_io.py"]
+
+
+def test_validator_messages_name_file_and_field():
+    from knee3d.toml_io import TomlTable, check_keys, check_number, check_vector
+    cases = [
+        (lambda: check_number("x", "f.toml", "a.b"), "f.toml: a.b: must be a number, got 'x'"),
+        (lambda: check_number(True, "f.toml", "a.b"), "f.toml: a.b: must be a number, got True"),
+        (lambda: check_number(float("inf"), "f.toml", "a.b"), "f.toml: a.b: must be finite, got inf"),
+        (lambda: check_number(0, "f.toml", "a.b", positive=True), "f.toml: a.b: must be > 0, got 0.0"),
+        (lambda: check_number(-1, None, "a.b", nonneg=True), "a.b: must be >= 0, got -1.0"),
+        (lambda: check_vector([1, 2], "f.toml", "a.v"), "f.toml: a.v: must be a list of 3 numbers, got [1, 2]"),
+        (lambda: check_vector([1, "2", 3], "f.toml", "a.v"), "f.toml: a.v[1]: must be a number, got '2'"),
+        (lambda: check_keys({"x": 1, "y": 2}, {"x"}, {"x"}, "f.toml", "t"),
+         "f.toml: t: unknown key(s) ['y']; allowed: ['x']"),
+        (lambda: check_keys({}, {"x"}, {"x"}, "f.toml", "t"), "f.toml: t: missing key(s) ['x']"),
+        (lambda: TomlTable({}, "t", "f.toml").number("k"), "f.toml: t.k: missing"),
+        (lambda: TomlTable({}, "", "f.toml").table("k"), "f.toml: k: missing table"),
+        (lambda: TomlTable({"k": [1.0]}, "t", "f.toml").vector("k", 2), "f.toml: t.k: must be a list of 2 numbers"),
+        (lambda: TomlTable({"k": "z"}, "t", "f.toml").choice("k", ("a", "b")), "f.toml: t.k: must be one of a, b, got 'z'"),
+        (lambda: TomlTable({"length_mm": 1.0}, "t", "f.toml").done(),
+         "f.toml: t.length_mm: unknown key (units are fixed by the key name: SI, angles in _deg)"),
+    ]
+    for call, message in cases:
+        with pytest.raises(ParameterError) as exc:
+            call()
+        assert str(exc.value).startswith(message), (str(exc.value), message)
+        assert "\n" not in str(exc.value)
+    t = TomlTable({"k": 2}, "t", "f.toml")
+    assert t.number("k", positive=True) == 2.0 and t.number("d", default=1) == 1.0 and not t.raw
+    t.done()

@@ -29,6 +29,7 @@ from ...isometric import IsometricKnee
 from ...muscle_parameters import MUSCLE_NAMES, HillConstants, MuscleSet, load_muscle_set
 from ...parameters import COMPARTMENTS, KneeParameters, load_parameters
 from ...patellofemoral import PatellofemoralGeometry, load_patellofemoral
+from ...toml_io import check_number, field_error
 
 MUSCLE_FIELDS = ("max_isometric_force", "optimal_fiber_length", "tendon_slack_length",
                  "pennation_angle_at_optimal")
@@ -199,13 +200,9 @@ def _pf_with(pf: PatellofemoralGeometry, path: str, value) -> PatellofemoralGeom
     """A copy with one stabilizer or patellar-ligament value replaced, checked as the file loader does
     (stiffness and length > 0, reference strain > -1)."""
     kind, i, fld = _pf_parts(pf, path)
-    v = float(value)
-    if not math.isfinite(v):
-        raise ParameterError(f"{path}: must be finite, got {value}")
+    v = check_number(float(value), None, path, positive=fld != "reference_strain")
     if fld == "reference_strain" and not v > -1.0:
-        raise ParameterError(f"{path}: must exceed -1, got {v}")
-    if fld != "reference_strain" and not v > 0.0:
-        raise ParameterError(f"{path}: must be > 0, got {v}")
+        raise field_error(None, path, f"must exceed -1, got {v}")
     if kind == "stabilizers":
         stabs = list(pf.stabilizers)
         stabs[i] = dataclasses.replace(stabs[i], **{fld: v})

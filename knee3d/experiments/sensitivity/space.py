@@ -43,7 +43,6 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import tomllib
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
@@ -51,6 +50,7 @@ from pathlib import Path
 import numpy as np
 
 from ...errors import ParameterError
+from ...toml_io import read_toml
 from .model import ModelParameters
 
 MODES = ("relative", "offset", "bounds")
@@ -174,12 +174,7 @@ def load_space(path, model: ModelParameters) -> ParameterSpace:
     """Read and validate a space file against ``model`` (which gives nominal values)."""
     path = resolve_space_path(str(path))
     where = str(path)
-    try:
-        raw = tomllib.loads(path.read_text())
-    except OSError as exc:
-        raise ParameterError(f"{where}: cannot read space file ({exc.strerror})") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ParameterError(f"{where}: not valid TOML: {exc}") from None
+    _, raw = read_toml(path, "space file")
     return space_from_dict(raw, model, where)
 
 
