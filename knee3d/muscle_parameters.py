@@ -6,7 +6,9 @@ Lenhart et al. (2015, Ann Biomed Eng 43:2675; OpenSim JAM, Apache-2.0), generate
 the output of ``knee3d calibrate-muscles`` started from it (force and slack-length scales fitted
 to human torque data; docs/isometric.md). SI units inside (N, m, rad); the file gives the
 pennation angle in degrees (``pennation_angle_at_optimal_deg``). A change is a copy:
-``dataclasses.replace`` or :meth:`MuscleSet.replace_muscle`.
+``dataclasses.replace`` or :meth:`MuscleSet.replace_muscle`. The muscle groups (extensors, flexors,
+TFL's angle-dependent role) are defined here once: :data:`MUSCLE_GROUPS`, :data:`EXTENSORS`,
+:data:`FLEXORS`, :data:`ANGLE_DEPENDENT`.
 """
 
 from __future__ import annotations
@@ -22,6 +24,24 @@ from .toml_io import (check_choice, check_keys, check_number, check_table, data_
 
 MUSCLE_NAMES = ("RF", "VMED", "VINT", "VLAT", "BFSH", "BFLH", "TEN", "MEM",
                 "GASLAT", "GASMED", "GRA", "SAR", "TFL")
+
+# What each muscle does at the knee: the one definition of the muscle groups (the isometric tasks'
+# agonists, the calibration's force groups, the quadriceps columns). Every muscle of MUSCLE_NAMES is in
+# exactly one group. Data of the muscle vocabulary, like MUSCLE_NAMES (which a muscle file must hold
+# exactly); a muscle file with its own set of muscles would carry its groups in the file.
+MUSCLE_GROUPS = {
+    # the quadriceps: they pull on the patella, which the patellar ligament ties to the tibia
+    "extensors": ("RF", "VMED", "VINT", "VLAT"),
+    # hamstrings, biceps short head, gastrocnemii, gracilis, sartorius
+    "flexors": ("BFSH", "BFLH", "TEN", "MEM", "GASLAT", "GASMED", "GRA", "SAR"),
+    # TFL: its flexion moment arm changes sign (28-29 deg in the packaged knee), so it is an agonist where
+    # the moment arm points in the task's direction (docs/isometric.md); a flexor for the calibration's
+    # force scale
+    "angle_dependent": ("TFL",),
+}
+EXTENSORS = MUSCLE_GROUPS["extensors"]
+FLEXORS = MUSCLE_GROUPS["flexors"]
+ANGLE_DEPENDENT = MUSCLE_GROUPS["angle_dependent"]
 
 
 @dataclass(frozen=True)

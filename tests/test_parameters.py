@@ -181,3 +181,45 @@ def test_validator_messages_name_file_and_field():
     t = TomlTable({"k": 2}, "t", "f.toml")
     assert t.number("k", positive=True) == 2.0 and t.number("d", default=1) == 1.0 and not t.raw
     t.done()
+
+
+# ---------------------------------------------------------------------------------- muscle groups
+
+# Modules that still spell out a muscle group of their own: the core refactoring (issue 11) switches
+# them to knee3d.muscle_parameters (EXTENSORS, FLEXORS). Empty this set as they switch; the test fails
+# for a copy not listed here and for a listed module that no longer holds one.
+KNOWN_GROUP_COPIES = {"isometric.py", "experiments/sensitivity/solve.py"}
+
+
+def test_muscle_groups_partition_the_muscles():
+    from knee3d.experiments.muscle_calibration import FORCE_GROUPS
+    from knee3d.muscle_parameters import ANGLE_DEPENDENT, EXTENSORS, FLEXORS, MUSCLE_GROUPS, MUSCLE_NAMES
+    members = [m for group in MUSCLE_GROUPS.values() for m in group]
+    assert sorted(members) == sorted(MUSCLE_NAMES)  # every muscle in exactly one group
+    assert (EXTENSORS, FLEXORS, ANGLE_DEPENDENT) == tuple(MUSCLE_GROUPS[g] for g in ("extensors", "flexors",
+                                                                                    "angle_dependent"))
+    assert EXTENSORS == ("RF", "VMED", "VINT", "VLAT") and ANGLE_DEPENDENT == ("TFL",)
+    # the calibration scales the extensors' forces and the flexors' with TFL's
+    assert FORCE_GROUPS == {"extensors": EXTENSORS, "flexors": FLEXORS + ANGLE_DEPENDENT}
+
+
+def test_muscle_groups_are_defined_once():
+    """No module but muscle_parameters lists muscles by name (a literal of two or more muscle names)."""
+    import ast
+    from pathlib import Path
+
+    import knee3d
+    from knee3d.muscle_parameters import MUSCLE_NAMES
+    pkg = Path(knee3d.__file__).parent
+    copies = {}
+    for path in sorted(pkg.rglob("*.py")):
+        rel = path.relative_to(pkg).as_posix()
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, (ast.Tuple, ast.List, ast.Set)) and len(node.elts) >= 2 and all(
+                    isinstance(e, ast.Constant) and e.value in MUSCLE_NAMES for e in node.elts):
+                copies.setdefault(rel, []).append(node.lineno)
+    copies.pop("muscle_parameters.py")
+    new = {k: v for k, v in copies.items() if k not in KNOWN_GROUP_COPIES}
+    assert not new, f"muscle groups spelled out again (import them from knee3d.muscle_parameters): {new}"
+    gone = sorted(KNOWN_GROUP_COPIES - set(copies))
+    assert not gone, f"switched to muscle_parameters: remove {gone} from KNOWN_GROUP_COPIES"

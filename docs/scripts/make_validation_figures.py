@@ -29,8 +29,8 @@ from knee3d.experiments.calibration import load_laxity_targets
 from knee3d.experiments.isometric import isometric_sweep, load_torque_targets
 from knee3d.experiments.passive import laxity, passive_path
 from knee3d.experiments.restraints import restraint_table
-from knee3d.isometric import EXTENSORS, IsometricKnee, IsometricTask
-from knee3d.muscle_parameters import load_muscle_set
+from knee3d.isometric import IsometricKnee, IsometricTask
+from knee3d.muscle_parameters import EXTENSORS, load_muscle_set
 from knee3d.outputs.plots import pyplot, save_figure
 from knee3d.parameters import default_parameter_path, load_parameters
 from knee3d.patellofemoral import load_patellofemoral

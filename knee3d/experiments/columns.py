@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..equilibrium import EquilibriumResult, PassiveKnee
-from ..isometric import EXTENSORS
+from ..muscle_parameters import EXTENSORS
 from .validity import isometric_validity, passive_validity, validity_text
 
 

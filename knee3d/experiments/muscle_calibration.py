@@ -39,13 +39,13 @@ import numpy as np
 
 from ..equilibrium import SolverOptions
 from ..errors import ContactError, Knee3dError
-from ..isometric import (EXTENSORS, IsometricKnee, IsometricTask, equilibrium_sensitivity, solve_isometric,
-                         torque_gradient)
+from ..isometric import IsometricKnee, IsometricTask, equilibrium_sensitivity, solve_isometric, torque_gradient
+from ..muscle_parameters import ANGLE_DEPENDENT, EXTENSORS, FLEXORS
 from ..muscles import HillModel, MuscleSolveError
 from .isometric import _failed, isometric_sweep, jumped
 
-FORCE_GROUPS = {"extensors": EXTENSORS,
-                "flexors": ("BFSH", "BFLH", "TEN", "MEM", "GASLAT", "GASMED", "GRA", "SAR", "TFL")}
+# one force scale for the extensors, one for the flexors with TFL (muscle_parameters.MUSCLE_GROUPS)
+FORCE_GROUPS = {"extensors": EXTENSORS, "flexors": FLEXORS + ANGLE_DEPENDENT}
 # one slack-length scale per muscle: the source's slack lengths are per muscle, and each muscle has its
 # own operating range to keep (an agonist must stay on its active force-length range at every angle)
 SLACK_GROUPS = {"vastus_medialis": ("VMED",), "vastus_intermedius": ("VINT",), "vastus_lateralis": ("VLAT",),
