@@ -7,8 +7,12 @@ from pathlib import Path
 
 import numpy as np
 
-from ..experiments.columns import (isometric_columns, ligament_contact_columns, state_columns,  # noqa: F401
-                                   tibial_pose_columns)
+# the row builders live in experiments.columns (the sensitivity studies read them too); re-exported here
+# beside the writers
+from ..experiments.columns import isometric_columns, ligament_contact_columns, state_columns, tibial_pose_columns
+
+__all__ = ["isometric_columns", "ligament_contact_columns", "read_csv", "state_columns", "tibial_pose_columns",
+           "write_csv"]
 
 
 def _fmt(v):
