@@ -190,8 +190,11 @@ def test_isometric_iteration_budget(iso):
     assert r.residual_norm > 1.0
 
 
+# the tibia 8 mm into the femur crushes a 6 mm Blankevoort layer; the patella tilted 2 rad about its long
+# axis turns the facet normals toward z_F, which no groove normal reaches (the contact search fails from
+# every start; a patella flexed far instead sometimes finds a spurious point and iterates)
 @pytest.mark.parametrize("what, index, shift", [("tibia 8 mm into the femur", 1, 0.008),
-                                                ("patella flexed 2.5 rad", 8, 2.5)])
+                                                ("patella tilted 2 rad", 10, 2.0)])
 def test_isometric_impossible_start_is_contact_failed(iso, what, index, shift):
     knee, s = iso
     z = s.z.copy()
