@@ -132,3 +132,94 @@ def test_bad_bundle_and_bad_toml(tmp_path):
         load_parameters(p)
     with pytest.raises(ParameterError, match="cannot read"):
         load_parameters(tmp_path / "nope.toml")
+
+
+# ---------------------------------------------------------------------------------- one validator
+
+def test_one_validator_for_every_loader():
+    """TOML is parsed in knee3d/toml_io.py only: every loader reads and checks through it."""
+    import ast
+    from pathlib import Path
+
+    import knee3d
+    pkg = Path(knee3d.__file__).parent
+    parsers = []
+    for path in pkg.rglob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = ([a.name for a in node.names] if isinstance(node, ast.Import)
+                     else [node.module] if isinstance(node, ast.ImportFrom) else [])
+            if "tomllib" in names:
+                parsers.append(str(path.relative_to(pkg)))
+    assert parsers == ["toml_io.py"]
+
+
+def test_validator_messages_name_file_and_field():
+    from knee3d.toml_io import TomlTable, check_keys, check_number, check_vector
+    cases = [
+        (lambda: check_number("x", "f.toml", "a.b"), "f.toml: a.b: must be a number, got 'x'"),
+        (lambda: check_number(True, "f.toml", "a.b"), "f.toml: a.b: must be a number, got True"),
+        (lambda: check_number(float("inf"), "f.toml", "a.b"), "f.toml: a.b: must be finite, got inf"),
+        (lambda: check_number(0, "f.toml", "a.b", positive=True), "f.toml: a.b: must be > 0, got 0.0"),
+        (lambda: check_number(-1, None, "a.b", nonneg=True), "a.b: must be >= 0, got -1.0"),
+        (lambda: check_vector([1, 2], "f.toml", "a.v"), "f.toml: a.v: must be a list of 3 numbers, got [1, 2]"),
+        (lambda: check_vector([1, "2", 3], "f.toml", "a.v"), "f.toml: a.v[1]: must be a number, got '2'"),
+        (lambda: check_keys({"x": 1, "y": 2}, {"x"}, {"x"}, "f.toml", "t"),
+         "f.toml: t: unknown key(s) ['y']; allowed: ['x']"),
+        (lambda: check_keys({}, {"x"}, {"x"}, "f.toml", "t"), "f.toml: t: missing key(s) ['x']"),
+        (lambda: TomlTable({}, "t", "f.toml").number("k"), "f.toml: t.k: missing"),
+        (lambda: TomlTable({}, "", "f.toml").table("k"), "f.toml: k: missing table"),
+        (lambda: TomlTable({"k": [1.0]}, "t", "f.toml").vector("k", 2), "f.toml: t.k: must be a list of 2 numbers"),
+        (lambda: TomlTable({"k": "z"}, "t", "f.toml").choice("k", ("a", "b")), "f.toml: t.k: must be one of a, b, got 'z'"),
+        (lambda: TomlTable({"length_mm": 1.0}, "t", "f.toml").done(),
+         "f.toml: t.length_mm: unknown key (units are fixed by the key name: SI, angles in _deg)"),
+    ]
+    for call, message in cases:
+        with pytest.raises(ParameterError) as exc:
+            call()
+        assert str(exc.value).startswith(message), (str(exc.value), message)
+        assert "\n" not in str(exc.value)
+    t = TomlTable({"k": 2}, "t", "f.toml")
+    assert t.number("k", positive=True) == 2.0 and t.number("d", default=1) == 1.0 and not t.raw
+    t.done()
+
+
+# ---------------------------------------------------------------------------------- muscle groups
+
+# Modules that still spell out a muscle group of their own: the core refactoring (issue 11) switches
+# them to knee3d.muscle_parameters (EXTENSORS, FLEXORS). Empty this set as they switch; the test fails
+# for a copy not listed here and for a listed module that no longer holds one.
+KNOWN_GROUP_COPIES = {"isometric.py", "experiments/sensitivity/solve.py"}
+
+
+def test_muscle_groups_partition_the_muscles():
+    from knee3d.experiments.muscle_calibration import FORCE_GROUPS
+    from knee3d.muscle_parameters import ANGLE_DEPENDENT, EXTENSORS, FLEXORS, MUSCLE_GROUPS, MUSCLE_NAMES
+    members = [m for group in MUSCLE_GROUPS.values() for m in group]
+    assert sorted(members) == sorted(MUSCLE_NAMES)  # every muscle in exactly one group
+    assert (EXTENSORS, FLEXORS, ANGLE_DEPENDENT) == tuple(MUSCLE_GROUPS[g] for g in ("extensors", "flexors",
+                                                                                    "angle_dependent"))
+    assert EXTENSORS == ("RF", "VMED", "VINT", "VLAT") and ANGLE_DEPENDENT == ("TFL",)
+    # the calibration scales the extensors' forces and the flexors' with TFL's
+    assert FORCE_GROUPS == {"extensors": EXTENSORS, "flexors": FLEXORS + ANGLE_DEPENDENT}
+
+
+def test_muscle_groups_are_defined_once():
+    """No module but muscle_parameters lists muscles by name (a literal of two or more muscle names)."""
+    import ast
+    from pathlib import Path
+
+    import knee3d
+    from knee3d.muscle_parameters import MUSCLE_NAMES
+    pkg = Path(knee3d.__file__).parent
+    copies = {}
+    for path in sorted(pkg.rglob("*.py")):
+        rel = path.relative_to(pkg).as_posix()
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, (ast.Tuple, ast.List, ast.Set)) and len(node.elts) >= 2 and all(
+                    isinstance(e, ast.Constant) and e.value in MUSCLE_NAMES for e in node.elts):
+                copies.setdefault(rel, []).append(node.lineno)
+    copies.pop("muscle_parameters.py")
+    new = {k: v for k, v in copies.items() if k not in KNOWN_GROUP_COPIES}
+    assert not new, f"muscle groups spelled out again (import them from knee3d.muscle_parameters): {new}"
+    gone = sorted(KNOWN_GROUP_COPIES - set(copies))
+    assert not gone, f"switched to muscle_parameters: remove {gone} from KNOWN_GROUP_COPIES"
