@@ -33,13 +33,13 @@ import numpy as np
 from .contact import ContactState, TibiofemoralContact
 from .elements import Gravity, PathBundles, TibialRigLoad
 from .elements import TibiofemoralContact as TibiofemoralContactElement
-from .errors import EquilibriumNotConverged
+from .errors import ContactError, EquilibriumNotConverged
 from .kinematics import FLEXION, NQ, KneeKinematics, KinematicState
 from .ligaments import LigamentSet, LigamentState
 from .model import KneeData, KneeModel
 from .parameters import KneeParameters
-from .problems import (ContinuationRules, EquilibriumProblem, IterationRecord, SolverOptions, Status,  # noqa: F401
-                       continuation, newton)
+from .problems import (ContinuationRules, EquilibriumProblem, IterationRecord, Solution, SolverOptions,  # noqa: F401
+                       Status, continuation, newton)
 
 FREE = np.array([0, 1, 2, 4, 5])  # tibial coordinates solved for (flexion prescribed)
 TRANSLATIONS = np.array([0, 1, 2])
@@ -156,9 +156,10 @@ class PassiveKnee:
         data = self.create_data() if data is None else data
         kin, acc = self.model.assemble(data, np.asarray(q, float), None, {"load": load, "gravity": gravity},
                                        derivatives)
-        return self._state(np.asarray(q, float), kin, acc, derivatives, details)
+        return self.state_of(np.asarray(q, float), kin, acc, derivatives, details)
 
-    def _state(self, q, kin, acc, derivatives, details) -> KneeState:
+    def state_of(self, q, kin, acc, derivatives, details) -> KneeState:
+        """The named state of an assembly at q (contact details filled in when ``details``)."""
         lig = acc.evaluations["ligaments"]
         con = acc.evaluations["tibiofemoral_contact"]
         if details:
@@ -171,7 +172,7 @@ class PassiveKnee:
                  data: KneeData | None = None):
         data = self.create_data() if data is None else data
         ev = self.problem(flexion_rad, load, gravity).evaluate(data, x, derivatives)
-        return ev.r, ev.J, self._state(ev.q, ev.kin, ev.acc, derivatives, details)
+        return ev.r, ev.J, self.state_of(ev.q, ev.kin, ev.acc, derivatives, details)
 
     @staticmethod
     def q_from_free(x, flexion_rad) -> np.ndarray:
@@ -203,9 +204,17 @@ def solve_equilibrium(knee: PassiveKnee, flexion_rad: float, load: TibialLoad = 
     :class:`EquilibriumNotConverged` instead of returning a non-converged result.
     """
     data = knee.create_data() if data is None else data
-    x = knee.seated_guess(flexion_rad) if x0 is None else np.array(x0, float)
-    sol = newton(knee.problem(flexion_rad, load, gravity), data, x, options)
-    return equilibrium_result(knee, sol, flexion_rad, load, strict)
+    problem = knee.problem(flexion_rad, load, gravity)
+    if x0 is None:
+        try:
+            x = knee.seated_guess(flexion_rad)
+        except ContactError as exc:  # the seated start itself cannot be evaluated: a failed solve, said so
+            sol = Solution(problem, Status.EVALUATION_FAILED, f"no seated start: {exc}", np.zeros(5),
+                           np.full(5, np.inf))
+            return equilibrium_result(knee, sol, flexion_rad, load, strict)
+    else:
+        x = np.array(x0, float)
+    return equilibrium_result(knee, newton(problem, data, x, options), flexion_rad, load, strict)
 
 
 def equilibrium_result(knee: PassiveKnee, sol, flexion_rad: float, load: TibialLoad, strict: bool = False,
@@ -213,7 +222,7 @@ def equilibrium_result(knee: PassiveKnee, sol, flexion_rad: float, load: TibialL
     """The passive result of a :class:`~knee3d.problems.Solution` (its state from the last evaluation)."""
     r = sol.r
     ev = sol.evaluation
-    state = knee._state(ev.q, ev.kin, ev.acc, ev.J is not None, True) if ev is not None else None
+    state = knee.state_of(ev.q, ev.kin, ev.acc, ev.J is not None, True) if ev is not None else None
     f_res = float(np.abs(r[TRANSLATIONS]).max())
     m_res = float(np.abs(r[ROTATIONS]).max())
     message = sol.message if sol.converged else (

@@ -45,13 +45,12 @@ from .errors import ContactError, Knee3dError, WrapError
 from .kinematics import FLEXION, NQ
 from .ligaments import LigamentSet
 from .model import Accumulator, KneeData, KneeModel
+from .muscle_parameters import EXTENSORS, FLEXORS  # noqa: F401  (re-exported)
 from .muscles import HillModel, MusclePaths, MuscleSolveError
 from .patellofemoral import PatellofemoralContact
 from .problems import EquilibriumProblem, SolverOptions, Solution, Status, newton
 from .problems import implicit_derivative as _implicit_derivative
 
-EXTENSORS = ("RF", "VMED", "VINT", "VLAT")
-FLEXORS = ("BFSH", "BFLH", "TEN", "MEM", "GASLAT", "GASMED", "GRA", "SAR")
 # muscles in neither group (TFL) are agonists where their moment arm points in the task direction
 TASKS = ("extension", "flexion")
 Q_FREE = np.array([0, 1, 2, 4, 5, 6, 7, 8, 9, 10, 11])

@@ -484,8 +484,7 @@ class PathWorkspace:
 
     def __deepcopy__(self, memo):
         new = PathWorkspace.__new__(PathWorkspace)
-        new.work, new.iwork = self.work.copy(), self.iwork.copy()
-        new._bind()
+        new.__setstate__({"work": self.work.copy(), "iwork": self.iwork.copy()})
         return new
 
     def __getstate__(self):

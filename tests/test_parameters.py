@@ -188,7 +188,7 @@ def test_validator_messages_name_file_and_field():
 # Modules that still spell out a muscle group of their own: the core refactoring (issue 11) switches
 # them to knee3d.muscle_parameters (EXTENSORS, FLEXORS). Empty this set as they switch; the test fails
 # for a copy not listed here and for a listed module that no longer holds one.
-KNOWN_GROUP_COPIES = {"isometric.py", "experiments/sensitivity/solve.py"}
+KNOWN_GROUP_COPIES: set = set()
 
 
 def test_muscle_groups_partition_the_muscles():

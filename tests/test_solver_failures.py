@@ -100,14 +100,13 @@ def _thin_layer_knee(params):
                                                             for c, v in params.contact.items()}))
 
 
-@pytest.mark.xfail(raises=ContactError, strict=True,
-                   reason="known defect: solve_equilibrium's default start (PassiveKnee.seated_guess) evaluates the "
-                          "contact outside the Newton's error handling, so a crushed layer there raises ContactError "
-                          "instead of returning status contact_failed (`knee3d passive` then exits 1, not 3)")
 def test_passive_default_start_that_crushes_a_layer_is_reported_not_raised(params):
+    """The default (seated) start is evaluated inside the solve's error handling: a crushed layer
+    there is a failed solve with the contact's message, not an exception."""
     knee = _thin_layer_knee(params)
     r = solve_equilibrium(knee, math.radians(30), PRELOAD)
     assert not r.converged and r.status == "contact_failed"
+    assert "crushed" in r.message and r.state is None
 
 
 def test_passive_non_unique_equilibrium_is_singular(params):

@@ -24,13 +24,13 @@ from ...errors import Knee3dError, ParameterError
 from ...isometric import (UNLOADED_UNKNOWNS, IsometricKnee, IsometricTask, isometric_result, solve_isometric,
                           with_message)
 from ...model import KneeData
+from ...muscle_parameters import EXTENSORS as QUADRICEPS
 from ...muscles import MuscleSolveError
 from ...problems import ContinuationRules, Status, continuation
 from ..columns import isometric_columns
 from ..isometric import isometric_sweep
 from .model import ModelParameters
 
-QUADRICEPS = ("RF", "VMED", "VINT", "VLAT")
 SOLVERS = ("newton", "hybr")
 MIN_CONTINUATION_STEP = 1.0 / 64
 _FAILURES = (Knee3dError, MuscleSolveError, np.linalg.LinAlgError, FloatingPointError)
