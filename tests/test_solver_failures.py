@@ -8,6 +8,8 @@ contact cannot be evaluated (``contact_failed``), an equilibrium that is not uni
 knee with flat plateaus and slack ligaments, and the condition limit itself), and a line search that
 finds no acceptable step (``line_search_failed``: an Armijo constant no step can satisfy). Each returns
 ``converged=False``, the status, a message saying where it stopped, and the residual actually found there.
+The inner solvers (the Hill equation, both contact-point searches, ``seat_patella``) raise errors naming
+what failed when their budgets run out.
 
 Commands (``knee3d.cli.main``): exit status 1 for bad input (before any work), 3 for a run that finished
 with angles or a fit that did not converge, for passive, laxity, sweep, reproduce and both calibrations.
@@ -242,6 +244,41 @@ def test_sweep_failure_rows(iso, task):
         assert not r.converged and r.status != "converged", (a, r.status)
         assert "stopped" in r.message, r.message
         assert r.flexion_rad == pytest.approx(math.radians(a))
+
+
+# ------------------------------------------------------------------------------------------------
+# the inner solvers: Hill equation, contact points, the seated patella
+
+def test_hill_solver_budget_names_the_unconverged_muscles():
+    from knee3d.muscles import HillModel, MuscleSolveError
+    ms = load_muscle_set()
+    hill = HillModel(ms)
+    l0 = np.array([m.optimal_fiber_length for m in ms.muscles])
+    lts = np.array([m.tendon_slack_length for m in ms.muscles])
+    L = lts + l0
+    L[0] = 0.9 * lts[0]  # RF slack: nothing to solve
+    with pytest.raises(MuscleSolveError, match=r"did not converge for \['VMED'"):
+        hill.solve(L, np.ones(13), max_iter=1)
+    sol = hill.solve(L, np.ones(13), max_iter=1, strict=False)
+    assert sol.converged[0] and not sol.converged[1:4].any()
+    assert hill.solve(L, np.ones(13)).converged.all()
+
+
+def test_contact_point_searches_fail_loudly(params):
+    from knee3d.contact import TibiofemoralContact
+    from knee3d.patellofemoral import PatellofemoralContact, seat_patella
+    tf = TibiofemoralContact(params)
+    with pytest.raises(ContactError, match="medial tibiofemoral contact point not found: Newton stopped after 0"):
+        tf.find_contact_points(tf.plane_normals_body, max_iter=0)
+    assert tf.find_contact_points(tf.plane_normals_body)[2] > 0  # with its budget it finds them
+    pf = PatellofemoralContact(load_patellofemoral())
+    with pytest.raises(ContactError, match="medial patellofemoral contact point not found for facet normal"):
+        pf.find_contact_points(np.array([[0.0, 0.0, 1.0], [0.0, 0.0, -1.0]]))  # no groove normal points along z
+    knee = PassiveKnee(params)
+    q = np.zeros(12)
+    q[3] = 0.5
+    with pytest.raises(ContactError, match="seat_patella: no seated patella .* after 1 iterations"):
+        seat_patella(pf, knee.kinematics, q, max_iter=1)
 
 
 # ------------------------------------------------------------------------------------------------
