@@ -18,10 +18,14 @@ out here independently from their equations, at random inputs covering every bra
   constant-thickness pennation (muscles.py docstring), Thelen 2003 curves written out here and the
   Millard 2012 curves through their public Bezier objects, at random lengths and activations.
 
-Measured agreement (this machine): ligament kernel vs reference <= 2e-16 relative (tolerance 1e-13);
-layer laws <= 3e-15 relative (tolerance 1e-12); contact point 1e-17 m, force 3e-15 relative
-(tolerance 1e-10), its derivatives 1e-10 (tolerance 1e-9 / 2e-9); Hill residual <= 1e-10 F0 (the solver's own tolerance), dF_T/dL 2e-9 relative
-(tolerance 1e-6).
+Measured agreement (this machine; tolerances in brackets): ligament kernel vs reference <= 4e-16
+relative (1e-13); layer laws, linear 2.5e-16, Blankevoort 6e-14 where its closed form cancels just
+above delta/h = 0.1 (1e-13, the law's documented accuracy, plus the input's rounding amplified by the
+law's condition number near a crushed layer); contact point 1.1e-14 m (1e-13 m: the contact Newton's
+own tolerance is 1e-14 m), force 2.6e-13 relative (1e-10), force and point derivatives 2.4e-10 and
+8e-11 of their largest entry (2e-9, 1e-9); Hill residual 9.7e-11 F0 (1e-10 F0, the solver's own
+tolerance), dF_T/dL 2.2e-7 relative with the Millard curves and 4.4e-8 with Thelen's (1e-6; the
+finite differences of the reference, through the Bezier curves' own root solve, are the floor).
 """
 
 import dataclasses
@@ -38,6 +42,7 @@ from knee3d.contact import (TibiofemoralContact, _layer_law, blankevoort1991_con
                             blankevoort1991_peak_pressure, paraboloid_contact_energy, paraboloid_contact_force,
                             paraboloid_contact_stiffness, paraboloid_peak_pressure)
 from knee3d.equilibrium import PassiveKnee
+from knee3d.errors import ContactError
 from knee3d.isometric import IsometricKnee
 from knee3d.ligaments import LigamentSet, _blankevoort_kernel, blankevoort_energy, blankevoort_force
 from knee3d.muscle_curves import active_force_length_curve, fiber_force_length_curve
@@ -296,7 +301,7 @@ def test_contact_element_rebuilt_from_the_geometry(law):
         try:
             tib = knee.kinematics.compute(q).tibia
             st = contact.evaluate(tib)
-        except Exception:  # a random pose may crush a Blankevoort layer (tested elsewhere)
+        except ContactError:  # a random pose may crush a Blankevoort layer (tested elsewhere)
             continue
         for i, comp in enumerate(contact.names):
             c = raw["contact"][comp]
@@ -451,5 +456,4 @@ def test_hill_solution_satisfies_the_isometric_equation(family):
             err = abs(sol.dforce_dlength[i] - want) / max(abs(want), 1e-3 * F0[i] / l0[i])
             worst = max(worst, err)
             assert err <= 1e-6, (m.name, sol.dforce_dlength[i], want)
-    print(f'{family}: worst relative dF/dL difference {worst:.2e}')
     assert worst > 0.0
