@@ -262,8 +262,9 @@ class IsometricKnee:
         m = self.model
         pf_force = lam[m.multipliers("patellofemoral_contact")].copy()
         T = float(lam[m.multipliers("patellar_ligament")][0])
-        return IsometricState(ev.q, mus.activation, ev.kin, e["ligaments"],
-                              self.passive.contact.with_details(e["tibiofemoral_contact"]),
+        contact = self.passive.contact.with_details(e["tibiofemoral_contact"])
+        e = {**e, "tibiofemoral_contact": contact}
+        return IsometricState(ev.q, mus.activation, ev.kin, e["ligaments"], contact,
                               e["patellofemoral_contact"].contact, e["patellar_stabilizers"], mus.lengths,
                               mus.moment_arms, mus.forces, mus.hill, pf_force, T, pad.force_N, pad.point,
                               pad.direction, ev.acc.tau.copy(), pad.force_N * pad.unit_generalized_force,

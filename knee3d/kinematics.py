@@ -120,6 +120,15 @@ class KneeKinematics:
         self._joints = {"tibia": self.tibia_joint, "patella": self.patella_joint}
         self._scratch = threading.local()
 
+    def __getstate__(self):
+        state = dict(self.__dict__)
+        state.pop("_scratch", None)  # (per-thread scratch: never copied)
+        return state
+
+    def __setstate__(self, state):
+        self.__dict__.update(state)
+        self._scratch = threading.local()
+
     def create_pin_data(self):
         """Pinocchio's data for this model (one per thread: see :class:`knee3d.model.KneeData`)."""
         return self.model.createData()

@@ -221,6 +221,9 @@ class KneeData:
         """Forget every warm start (the next evaluation starts its inner solvers cold)."""
         self.workspaces = {el.name: el.workspace() for el in self.model.elements}
 
+    def __deepcopy__(self, memo) -> "KneeData":
+        return self.copy()
+
     def copy(self) -> "KneeData":
         new = KneeData.__new__(KneeData)
         new.model = self.model

@@ -19,6 +19,8 @@ import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
+
 from .path_parameters import parse_wrap_object
 # TomlTable, packaged_file and read_toml live in toml_io; they are also importable from here for the
 # patellofemoral loader (patellar_facets.py) until it imports them from toml_io
@@ -107,10 +109,13 @@ class Plateau:
 
 @dataclass(frozen=True)
 class Shank:
-    """Shank + foot (ankle neutral) lumped on the tibia: mass and centre of mass in T."""
+    """Shank + foot (ankle neutral) lumped on the tibia: mass, centre of mass in T and the rotational
+    inertia about that centre in T's axes (Ixx, Iyy, Izz, Ixy, Ixz, Iyz; products as tensor entries,
+    Ixy = -sum m x y). Statics read only the mass and the centre; dynamics read the inertia."""
 
     mass_kg: float
     com_m: tuple[float, float, float]
+    inertia_kg_m2: tuple[float, float, float, float, float, float] | None = None
 
 
 @dataclass(frozen=True)
@@ -288,7 +293,8 @@ def _from_dict(raw: dict, where: str) -> KneeParameters:
     for t in (c_t, f_t, p_t):
         t.done()
     s_t = top.table("shank")
-    shank = Shank(s_t.number("mass_kg"), s_t.vector("com_m"))
+    inertia = s_t.vector("inertia_kg_m2", 6) if "inertia_kg_m2" in s_t.raw else None
+    shank = Shank(s_t.number("mass_kg"), s_t.vector("com_m"), inertia)
     s_t.done()
     top.done()
     return KneeParameters(tuple(ligaments), law, contact, condyles, plateaus, shank, wrap_objects)
@@ -373,6 +379,13 @@ def _validate(p: KneeParameters, where: str) -> None:
     if not 0.0 <= p.shank.mass_kg < 50:
         bad("shank.mass_kg", f"must lie in [0, 50) kg, got {p.shank.mass_kg}")
     point("shank.com_m", p.shank.com_m)
+    if p.shank.inertia_kg_m2 is not None:
+        xx, yy, zz, xy, xz, yz = p.shank.inertia_kg_m2
+        tensor = np.array([[xx, xy, xz], [xy, yy, yz], [xz, yz, zz]])
+        eig = np.linalg.eigvalsh(tensor) if np.all(np.isfinite(tensor)) else np.array([np.nan] * 3)
+        # a rigid body's principal moments are positive and obey the triangle inequality
+        if not (np.all(eig > 0) and eig[0] + eig[1] >= eig[2] * (1 - 1e-9)):
+            bad("shank.inertia_kg_m2", f"is not the inertia of a rigid body (principal moments {eig})")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -483,6 +496,8 @@ def to_toml(p: KneeParameters, header: str | None = None, sources: dict | None =
     table("shank")
     kv("shank", "mass_kg", p.shank.mass_kg)
     kv("shank", "com_m", p.shank.com_m)
+    if p.shank.inertia_kg_m2 is not None:
+        kv("shank", "inertia_kg_m2", p.shank.inertia_kg_m2)
     return "\n".join(lines).lstrip("\n") + "\n"
 
 

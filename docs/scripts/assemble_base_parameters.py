@@ -91,8 +91,15 @@ def main(data_dir: str) -> None:
     sources["shank.mass_kg"] = f"tibia+talus+calcn+toes of lenhart2015.osim, scaled by mass {SUBJECT_MASS_KG:g}/{total:.4g} kg"
     sources["shank.com_m"] = "combined centre of mass of the same bodies, ankle neutral, tibia_proximal_r (m)"
     sources["ligament_law.transition_strain"] = "2 eps_l with eps_l = 0.03 (Blankevoort 1991; OpenSim Blankevoort1991Ligament default)"
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    import shank_inertia as si  # the inertia about the combined com (parallel axes), in T
+    osim = si.Osim(data / "opensim" / "lenhart2015.osim")
+    _, _, I = si.combine(si.parts_in_T(osim, si.SHANK_BODIES))
+    inertia = tuple(round(float(v) * SUBJECT_MASS_KG / total, 8) for v in si.inertia_six(I))
+    sources["shank.inertia_kg_m2"] = ("about the com, T axes (Ixx Iyy Izz Ixy Ixz Iyz, products as tensor entries); the "
+                                      "same bodies, scaled as the mass (docs/scripts/shank_inertia.py)")
     params = KneeParameters(tuple(ligs), LigamentLaw(0.06), contact, condyles, plateaus,
-                            Shank(round(mass, 4), tuple(round(float(x), 5) for x in com)))
+                            Shank(round(mass, 4), tuple(round(float(x), 5) for x in com), inertia))
     header = ("knee3d parameters: UNCALIBRATED base knee assembled from Lenhart et al. 2015 (Ann Biomed Eng\n"
               "43:2675; OpenSim JAM jam-resources, Apache-2.0) by docs/scripts/assemble_base_parameters.py.\n"
               "SI units (m, N, Pa); angles in degrees where a key ends in _deg. Frames: femur_distal_r (F),\n"

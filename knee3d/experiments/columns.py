@@ -7,7 +7,6 @@ from __future__ import annotations
 import numpy as np
 
 from ..equilibrium import EquilibriumResult, PassiveKnee
-from ..muscle_parameters import EXTENSORS
 from .validity import isometric_validity, passive_validity, validity_text
 
 
@@ -54,22 +53,10 @@ def _convergence_columns(result) -> dict:
     }
 
 
-def ligament_contact_columns(names, ligaments, contact) -> dict:
-    """lig_<bundle>_N/_strain and the tibiofemoral contact columns (forces, depths, areas, points)."""
-    row = {}
-    for n, T, e in zip(names, ligaments.tensions, ligaments.strains):
-        row[f"lig_{n}_N"] = T
-        row[f"lig_{n}_strain"] = e
-    for i, comp in enumerate(("medial", "lateral")):
-        row[f"tf_{comp}_N"] = contact.force[i]
-    row["tf_total_N"] = float(contact.force.sum())
-    for i, comp in enumerate(("medial", "lateral")):
-        row[f"tf_{comp}_depth_mm"] = 1e3 * contact.depth[i]
-        row[f"tf_{comp}_depth_ratio"] = contact.depth_ratio[i]
-        row[f"tf_{comp}_area_mm2"] = 1e6 * contact.area[i]
-        for axis, v in zip("xyz", contact.femur_points[i]):
-            row[f"tf_{comp}_point_{axis}_mm"] = 1e3 * v
-    return row
+def element_columns(model, evaluations: dict) -> dict:
+    """Every force element's declared outputs (``ForceElement.columns``), in the model's element
+    order: adding an element to a knee adds its columns."""
+    return model.columns(evaluations)
 
 
 def state_columns(knee: PassiveKnee, result: EquilibriumResult) -> dict:
@@ -87,7 +74,7 @@ def state_columns(knee: PassiveKnee, result: EquilibriumResult) -> dict:
             row[f"lig_{n}_N"] = np.nan
             row[f"lig_{n}_strain"] = np.nan
         return row
-    row.update(ligament_contact_columns(names, st.ligaments, st.contact))
+    row.update(element_columns(knee.model, {"ligaments": st.ligaments, "tibiofemoral_contact": st.contact}))
     row["flexion_moment_Nm"] = result.flexion_moment_Nm
     row["validity"] = validity_text(passive_validity(knee, st))
     return row
@@ -103,28 +90,9 @@ def isometric_columns(knee, result) -> dict:
     for k in ("tibia_force_residual_N", "tibia_moment_residual_Nm", "patella_force_residual_N",
               "patella_moment_residual_Nm", "gap_residual_m", "length_residual_m"):
         row[k] = getattr(result, k)
-    names = knee.muscle_names
     if st is None:
         return row
-    for n, F in zip(names, st.muscle_forces):
-        row[f"mus_{n}_N"] = F
-    row["quadriceps_N"] = float(sum(F for n, F in zip(names, st.muscle_forces) if n in EXTENSORS))
-    for n, L, r, a in zip(names, st.muscle_lengths, st.muscle_moment_arms[:, 3], st.activation):
-        row[f"mus_{n}_length_mm"] = 1e3 * L
-        row[f"mus_{n}_flexion_moment_arm_mm"] = 1e3 * r
-        row[f"mus_{n}_activation"] = a
-    row.update(ligament_contact_columns(knee.passive.ligaments.names, st.ligaments, st.contact))
-    for i, comp in enumerate(("medial", "lateral")):
-        row[f"pf_{comp}_N"] = st.pf_force[i]
-    # the resultant on the patella: the magnitude of the vector sum of the two facet forces (each
-    # along its facet normal), not the sum of their magnitudes
-    row["pf_total_N"] = float(np.linalg.norm(st.pf_force @ st.patellofemoral.normals))
-    for i, comp in enumerate(("medial", "lateral")):
-        for axis, v in zip("xyz", st.patellofemoral.groove_points[i]):
-            row[f"pf_{comp}_point_{axis}_mm"] = 1e3 * v
-    row["patellar_ligament_N"] = st.patellar_ligament_N
-    for n, T in zip(knee.stabilizers.names, st.stabilizers.tensions):
-        row[f"pfl_{n}_N"] = T
+    row.update(element_columns(knee.model, st.evaluations))
     q = result.q
     for i, name in enumerate(("x", "y", "z")):
         row[f"patella_{name}_mm"] = 1e3 * q[6 + i]

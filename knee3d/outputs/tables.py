@@ -9,9 +9,9 @@ import numpy as np
 
 # the row builders live in experiments.columns (the sensitivity studies read them too); re-exported here
 # beside the writers
-from ..experiments.columns import isometric_columns, ligament_contact_columns, state_columns, tibial_pose_columns
+from ..experiments.columns import element_columns, isometric_columns, state_columns, tibial_pose_columns
 
-__all__ = ["isometric_columns", "ligament_contact_columns", "read_csv", "state_columns", "tibial_pose_columns",
+__all__ = ["element_columns", "isometric_columns", "read_csv", "state_columns", "tibial_pose_columns",
            "write_csv"]
 
 
