@@ -48,22 +48,28 @@ def median_time(fn, n):
 
 
 def components(knee, z, phi, act, rep):
+    """Each element's own evaluation (warm: its workspace of one KneeData), then the whole residual
+    and Jacobian of the problem (every element added into the accumulator)."""
+    data = knee.create_data()
+    ws = data.workspaces
     q = knee.q_from_z(z, phi)
-    kin = knee.kinematics.compute(q, True)
+    kin = knee.kinematics.compute(q, True, data=data.pin)
     tib = kin.tibia
-    paths = knee.paths.evaluate(kin)
+    paths = knee.paths.evaluate(kin, workspace=ws["muscles"])
+    problem = knee.problem(phi, act)
     rows = [
-        ("kinematics (pinocchio + dJ/dq)", lambda: knee.kinematics.compute(q, True)),
+        ("kinematics (pinocchio + dJ/dq)", lambda: knee.kinematics.compute(q, True, data=data.pin)),
         (f"{len(knee.passive.ligaments.names)} ligaments (paths, wrapped where the source wraps)",
-         lambda: knee.passive.ligaments.evaluate(kin, True)),
-        ("tibiofemoral contact", lambda: knee.passive.contact.evaluate(tib, True, False)),
-        ("2 patellar stabilizers", lambda: knee.stabilizers.evaluate(kin, True)),
-        ("muscle paths, 2nd order", lambda: knee.paths.evaluate(kin, second_order=True)),
-        ("muscle paths, 1st order", lambda: knee.paths.evaluate(kin, second_order=False)),
+         lambda: knee.passive.ligaments.evaluate(kin, True, workspace=ws["ligaments"])),
+        ("tibiofemoral contact", lambda: knee.passive.contact.evaluate(tib, True, False,
+                                                                       workspace=ws["tibiofemoral_contact"])),
+        ("2 patellar stabilizers", lambda: knee.stabilizers.evaluate(kin, True, workspace=ws["patellar_stabilizers"])),
+        ("muscle paths, 2nd order", lambda: knee.paths.evaluate(kin, second_order=True, workspace=ws["muscles"])),
+        ("muscle paths, 1st order", lambda: knee.paths.evaluate(kin, second_order=False, workspace=ws["muscles"])),
         ("Hill solve (13 muscles)", lambda: knee.hill.solve(paths.length, act)),
-        ("patellofemoral contact", lambda: knee.pf.evaluate(kin, True)),
-        ("evaluate: residual + exact Jacobian", lambda: knee.evaluate(z, phi, act)),
-        ("evaluate: residual only", lambda: knee.evaluate(z, phi, act, derivatives=False)),
+        ("patellofemoral contact", lambda: knee.pf.evaluate(kin, True, workspace=ws["patellofemoral_contact"])),
+        ("evaluate: residual + exact Jacobian", lambda: problem.evaluate(data, z)),
+        ("evaluate: residual only", lambda: problem.evaluate(data, z, derivatives=False)),
     ]
     print("  components at 45 deg (median):")
     for name, fn in rows:
@@ -92,9 +98,11 @@ def scipy_sweep(knee, task, sweep):
             z0 = z1 if len(hist) < 2 or abs(a1 - hist[-2][0]) < 1e-12 else \
                 z1 + (z1 - hist[-2][1]) * (phi - a1) / (a1 - hist[-2][0])
 
+            data = knee.create_data()
+
             def f(z):
                 try:
-                    return knee.scale * knee.evaluate(z, phi, act, derivatives=False)[0]
+                    return knee.scale * knee.evaluate(z, phi, act, derivatives=False, data=data)[0]
                 except Exception:  # noqa: BLE001 - a failed evaluation is a large residual for hybr
                     return np.full(15, 1e6)
 
@@ -128,12 +136,13 @@ def main():
         print(f" maximum {name}")
         if name == "extension":
             components(knee, base.z, phi, act, rep * 20)
-        t_new, r = median_time(lambda: solve_isometric(knee, task, phi, base.z, activation=act), rep)
+        data = knee.create_data()
+        t_new, r = median_time(lambda: solve_isometric(knee, task, phi, base.z, activation=act, data=data), rep)
         nfev = {"n": 0}
 
         def f(z):
             nfev["n"] += 1
-            return knee.scale * knee.evaluate(z, phi, act, derivatives=False)[0]
+            return knee.scale * knee.evaluate(z, phi, act, derivatives=False, data=data)[0]
 
         def scipy_solve():
             nfev["n"] = 0

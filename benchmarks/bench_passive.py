@@ -44,18 +44,19 @@ def main():
     args = ap.parse_args()
     rep = 5 if args.quick else 30
     knee = PassiveKnee(load_parameters())
+    data = knee.create_data()  # the warm starts of every solve and residual below (one chain, as a solver's)
     print(f"knee3d passive-knee benchmarks (median of repeats; load average {os.getloadavg()[0]:.2f} on "
           f"{os.cpu_count()} cores; OPENBLAS_NUM_THREADS={os.environ['OPENBLAS_NUM_THREADS']})")
     for deg in (30.0, 60.0):
         phi = np.radians(deg)
         start = solve_equilibrium(knee, np.radians(deg - 1.0), PRELOAD).q[FREE]
-        t_res, _ = timeit(lambda: knee.residual(start, phi, PRELOAD), rep * 10)
-        t_new, r = timeit(lambda: solve_equilibrium(knee, phi, PRELOAD, x0=start), rep)
+        t_res, _ = timeit(lambda: knee.residual(start, phi, PRELOAD, data=data), rep * 10)
+        t_new, r = timeit(lambda: solve_equilibrium(knee, phi, PRELOAD, x0=start, data=data), rep)
         nfev = {"n": 0}
 
         def f(y):
             nfev["n"] += 1
-            return SCALE * knee.residual(y, phi, PRELOAD, derivatives=False)[0]
+            return SCALE * knee.residual(y, phi, PRELOAD, derivatives=False, data=data)[0]
 
         def scipy_solve():
             nfev["n"] = 0
@@ -78,7 +79,7 @@ def main():
         n_ok = 0
         for a in angles:
             phi = np.radians(a)
-            s = root(lambda y: SCALE * knee.residual(y, phi, PRELOAD, derivatives=False)[0], x, method="hybr",
+            s = root(lambda y: SCALE * knee.residual(y, phi, PRELOAD, derivatives=False, data=data)[0], x, method="hybr",
                      options={"xtol": 1e-12})
             if s.success:
                 x, n_ok = s.x, n_ok + 1
