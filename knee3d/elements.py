@@ -86,6 +86,7 @@ class PathBundles(ForceElement):
         self.name = name
         self.ligaments = ligaments
         self.prefix = prefix
+        self.uses_patella = ligaments.paths.uses_patella
 
     def workspace(self):
         return self.ligaments.paths.workspace()
@@ -142,6 +143,7 @@ class Muscles(ForceElement):
         self.hill = hill
         self.names = tuple(paths.names)
         self._extensors = np.array([n in extensors for n in self.names])
+        self.uses_patella = paths.uses_patella
 
     def workspace(self):
         return self.paths.workspace()
@@ -167,6 +169,8 @@ class Muscles(ForceElement):
 class TibiofemoralContact(ForceElement):
     """The medial and lateral elastic-layer contacts (``knee3d.contact``): forces along the plateau
     normals at the femoral contact points, which slide (exact dx/dq)."""
+
+    uses_patella = False
 
     def __init__(self, name: str, contact: _ContactGeometry):
         self.name = name
@@ -219,6 +223,7 @@ class Gravity(ForceElement):
     def __init__(self, name: str, kinematics, body: str = "tibia", gravity_m_s2=None):
         self.name = name
         self.body = body
+        self.uses_patella = body == "patella"
         self.mass_kg, self.com_body = kinematics.body_mass(body)
         self.gravity_m_s2 = None if gravity_m_s2 is None else np.asarray(gravity_m_s2, float)
 
@@ -249,6 +254,7 @@ class TibialRigLoad(ForceElement):
     the tibial long axis y_T, varus moment about e, internal moment about y_T."""
 
     inputs = ("load",)
+    uses_patella = False
 
     def __init__(self, name: str = "rig_load"):
         self.name = name
@@ -489,6 +495,7 @@ class PadReaction(ConstraintElement):
 
     multipliers = ("pad_force_N",)
     equations = ()
+    uses_patella = False
 
     def __init__(self, name: str, pad_point_m):
         self.name = name

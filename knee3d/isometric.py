@@ -270,12 +270,6 @@ class IsometricKnee:
                               pad.direction, ev.acc.tau.copy(), pad.force_N * pad.unit_generalized_force,
                               grav.generalized_force, e)
 
-    def evaluate_tibia_only(self, z, flexion_rad, activation, data: KneeData | None = None):
-        """The 6 tibial equations with an unloaded patella (T = lambda = 0) and their Jacobian
-        (6, 15); muscles act on the tibia through their tibial attachments only."""
-        r, J, st = self.evaluate(z, flexion_rad, activation, data=data)
-        return r[:6], J[:6], st
-
     def torque(self, z, flexion_rad, task: "IsometricTask", data: KneeData | None = None) -> float:
         """Dynamometer torque at unknowns ``z``: s (P g_pad + g_gravity)[flexion] (module docstring)."""
         data = self.create_data() if data is None else data

@@ -73,6 +73,7 @@ class ForceElement:
 
     name: str = ""
     inputs: tuple = ()
+    uses_patella: bool = True  # False: the element never reads the patella's Jacobian derivative
     multipliers: tuple = ()  # constraint elements: names of their multipliers (with units)
     equations: tuple = ()  # constraint elements: their Equation s
 
@@ -131,6 +132,10 @@ class KneeModel:
         self.equations = tuple(self.equations)
         self.equation_names = tuple(eq.name for eq in self.equations)
         self._constraints = tuple(el for el in self.elements if isinstance(el, ConstraintElement))
+        # the assembly's plan, taken once: (element, is a constraint, multiplier and equation offsets, count)
+        self._plan = tuple((el, isinstance(el, ConstraintElement), self._multiplier_offset[el.name],
+                            self._equation_offset[el.name], len(el.multipliers)) for el in self.elements)
+        self._patella_derivatives = any(getattr(el, "uses_patella", True) for el in self.elements)
 
     def element(self, name: str) -> ForceElement:
         try:
@@ -174,17 +179,16 @@ class KneeModel:
         multipliers ``multipliers`` (default 0): the one accumulation every problem uses."""
         inputs = {} if inputs is None else inputs
         if kin is None:
-            kin = self.kinematics.compute(q, derivatives, data=data.pin)
+            kin = self.kinematics.compute(q, derivatives, self._patella_derivatives, data=data.pin)
         acc = Accumulator(self.nq, len(self.multiplier_names), len(self.equations))
         lam = np.zeros(len(self.multiplier_names)) if multipliers is None else multipliers
         ws = data.workspaces
-        for el in self.elements:
-            if isinstance(el, ConstraintElement):
-                m, e = self._multiplier_offset[el.name], self._equation_offset[el.name]
-                acc.evaluations[el.name] = el.add_constraint(kin, lam[m:m + len(el.multipliers)], inputs,
-                                                             ws[el.name], acc, m, e, derivatives)
+        out = acc.evaluations
+        for el, constraint, m, e, n in self._plan:
+            if constraint:
+                out[el.name] = el.add_constraint(kin, lam[m:m + n], inputs, ws[el.name], acc, m, e, derivatives)
             else:
-                acc.evaluations[el.name] = el.add(kin, inputs, ws[el.name], acc, derivatives)
+                out[el.name] = el.add(kin, inputs, ws[el.name], acc, derivatives)
         return kin, acc
 
     def columns(self, evaluations: dict) -> dict:

@@ -545,8 +545,16 @@ def newton(problem: Problem, data: KneeData, z0, options: SolverOptions = Solver
     return Solution(problem, status, message, z, r, tuple(log), float(cond), ev)
 
 
-def implicit_derivative(jacobian: np.ndarray, dresidual_dp: np.ndarray) -> np.ndarray:
-    """dz/dp = -(dr/dz)^-1 dr/dp (implicit function theorem) at a solution with Jacobian dr/dz."""
+def implicit_derivative(solution, dresidual_dp: np.ndarray) -> np.ndarray:
+    """dz/dp = -(dr/dz)^-1 dr/dp (implicit function theorem) at a converged :class:`Solution` (its
+    last evaluation's exact Jacobian) or at a given Jacobian dr/dz (an array); ``dresidual_dp``
+    (n_equations, n_p): the residual's partial derivatives at fixed z."""
+    if isinstance(solution, Solution):
+        if not solution.converged:
+            raise Knee3dError(f"{solution.problem.name}: dz/dp needs a converged solution (status {solution.status})")
+        jacobian = solution.evaluation.J
+    else:
+        jacobian = np.asarray(solution, float)
     return -np.linalg.solve(jacobian, np.asarray(dresidual_dp, float))
 
 

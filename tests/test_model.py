@@ -272,3 +272,23 @@ def test_passive_solve_with_shared_data_matches_fresh_data(knee):
     a = solve_equilibrium(knee, np.radians(40), TibialLoad(compression_N=20.0), data=data)
     b = solve_equilibrium(knee, np.radians(40), TibialLoad(compression_N=20.0))
     np.testing.assert_allclose(a.q, b.q, atol=1e-9)
+
+
+def test_implicit_derivative_of_a_solution_matches_a_resolve(knee):
+    """dz/dp of the passive equilibrium for p = the anterior load, from the solution's own Jacobian,
+    against re-solving at p +- h (dr/dp: minus the generalized force of a unit anterior load)."""
+    from knee3d.problems import implicit_derivative
+    phi = np.radians(30)
+    base = TibialLoad(compression_N=20.0)
+    data = knee.create_data()
+    p = knee.problem(phi, base)
+    sol = newton(p, data, knee.seated_guess(phi))
+    unit = TibialLoad(anterior_force_N=1.0)
+    # the residual is linear in the load: dr/dp is the difference of two assemblies at the solution
+    with_unit = knee.model.assemble(knee.create_data(), sol.q, None, {"load": base + unit})[1].tau
+    without = knee.model.assemble(knee.create_data(), sol.q, None, {"load": base})[1].tau
+    dz = implicit_derivative(sol, (with_unit - without)[p.balanced][:, None])[:, 0]
+    h = 0.05  # N: the knee is soft near zero load (0.7 mm/N), so the central difference's h^2 error stays < 1e-3
+    zp = newton(knee.problem(phi, base + unit.scaled(h)), data, sol.z).z
+    zm = newton(knee.problem(phi, base + unit.scaled(-h)), data, sol.z).z
+    np.testing.assert_allclose(dz, (zp - zm) / (2 * h), rtol=1e-3, atol=1e-9)
