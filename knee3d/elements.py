@@ -23,7 +23,7 @@ import numpy as np
 
 from .contact import TibiofemoralContact as _ContactGeometry
 from .kinematics import FLEXION, KinematicState, cross, point_jacobians_kernel, wrench_kernel
-from .ligaments import LigamentSet
+from .ligaments import LigamentSet, path_accumulate_kernel
 from .model import Accumulator, ConstraintElement, Equation, ForceElement
 from .muscles import HillModel, MusclePaths
 from .patellofemoral import PatellofemoralContact
@@ -34,25 +34,6 @@ KAPPA_GAP = 1e5  # N/m: units of the complementarity equation (a gap in m times 
 KAPPA_LENGTH = 1e5  # N/m: units of the inextensibility equation
 FB_SMOOTHING_N = 1e-6  # Fischer-Burmeister smoothing (shifts gap * lambda by mu^2)
 GAP_TOL_M = 1e-9  # a constraint holds when its geometric residual is below this
-
-
-@_jit
-def path_accumulate_kernel(T, dT, dL, d2L, tau, dtau, derivatives):
-    """tau -= sum_m T_m dL_m; dtau -= sum_m dT_m dL_m dL_m^T + T_m d2L_m (in place)."""
-    nm, nq = dL.shape
-    for k in range(nq):
-        s = 0.0
-        for m in range(nm):
-            s += T[m] * dL[m, k]
-        tau[k] -= s
-    if not derivatives:
-        return
-    for i in range(nq):
-        for j in range(nq):
-            s = 0.0
-            for m in range(nm):
-                s += dT[m] * dL[m, i] * dL[m, j] + T[m] * d2L[m, i, j]
-            dtau[i, j] -= s
 
 
 @_jit
@@ -92,11 +73,7 @@ class PathBundles(ForceElement):
         return self.ligaments.paths.workspace()
 
     def add(self, kin, inputs, workspace, acc, derivatives):
-        ev = self.ligaments.evaluate(kin, derivatives, workspace=workspace)
-        p = ev.path
-        path_accumulate_kernel(ev.tensions, ev.dtension_dlength, p.jacobian,
-                               p.hessian if derivatives else _NO_D2L, acc.tau, acc.dtau_dq, derivatives)
-        return ev
+        return self.ligaments.evaluate_into(kin, acc.tau, acc.dtau_dq, derivatives, workspace=workspace)
 
     def columns(self, ev) -> dict:
         row = {}
@@ -232,20 +209,25 @@ class Gravity(ForceElement):
         if g is None:
             return None
         b = kin.body(self.body)
-        x = (b.rotation @ self.com_body + b.translation)[None]
-        f = (self.mass_kg * np.asarray(g, float))[None]
-        tau = _gravity_into_kernel(b.jacobian, b.jacobian_derivative if derivatives else _NO_DJ, x, f, derivatives,
-                                   acc.tau, acc.dtau_dq)
+        x, f, tau = _gravity_into_kernel(b.rotation, b.translation, b.jacobian,
+                                         b.jacobian_derivative if derivatives else _NO_DJ, self.com_body,
+                                         self.mass_kg * np.asarray(g, float), derivatives, acc.tau, acc.dtau_dq)
         return PointForceEvaluation(x[0], f[0], tau)
 
 
 @_jit
-def _gravity_into_kernel(J, dJ, x, f, derivatives, tau, dtau):
-    """A weight f at the body point x (its position moves with the body; the force is constant)."""
+def _gravity_into_kernel(R, t, J, dJ, com_body, weight, derivatives, tau, dtau):
+    """The weight at the body's centre of mass x = R c + t (x moves with the body; the force is constant)."""
     nq = J.shape[1]
+    x = np.empty((1, 3))
+    f = np.empty((1, 3))
+    for a in range(3):
+        x[0, a] = (R[a, 0] * com_body[0] + R[a, 1] * com_body[1] + R[a, 2] * com_body[2]) + t[a]
+        f[0, a] = weight[a]
     dx = point_jacobians_kernel(x, J) if derivatives else np.zeros((1, 3, nq))
-    return wrench_into_kernel(J, dJ, x, f, np.zeros((1, 3, nq)), dx, np.zeros(3), np.zeros((3, nq)), derivatives,
-                              tau, dtau)
+    g = wrench_into_kernel(J, dJ, x, f, np.zeros((1, 3, nq)), dx, np.zeros(3), np.zeros((3, nq)), derivatives,
+                           tau, dtau)
+    return x, f, g
 
 
 class TibialRigLoad(ForceElement):
@@ -323,8 +305,15 @@ def _two_point_unit_kernel(Jt, dJt, Jp, dJp, xt, xa, derivatives):
 
 
 @_jit
-def _patellar_ligament_into(Jt, dJt, Jp, dJp, xt, xa, derivatives, T, length, m, e, tau, dtau, G_out, h, dh):
-    """Writes G (column m), h (row e), dh/dq and adds T G, T dG/dq (in place); returns L."""
+def _patellar_ligament_into(Rt, tt, Jt, dJt, Rp, tp, Jp, dJp, tuberosity, apex, derivatives, T, length, m, e, tau, dtau,
+                            G_out, h, dh):
+    """Writes G (column m), h (row e), dh/dq and adds T G, T dG/dq (in place); returns L and the two
+    attachments (world)."""
+    xt = np.empty((1, 3))
+    xa = np.empty((1, 3))
+    for a in range(3):
+        xt[0, a] = (Rt[a, 0] * tuberosity[0] + Rt[a, 1] * tuberosity[1] + Rt[a, 2] * tuberosity[2]) + tt[a]
+        xa[0, a] = (Rp[a, 0] * apex[0] + Rp[a, 1] * apex[1] + Rp[a, 2] * apex[2]) + tp[a]
     L, grad, G, dG = _two_point_unit_kernel(Jt, dJt, Jp, dJp, xt, xa, derivatives)
     nq = G.shape[0]
     for k in range(nq):
@@ -336,7 +325,7 @@ def _patellar_ligament_into(Jt, dJt, Jp, dJp, xt, xa, derivatives, T, length, m,
             dh[e, k] = KAPPA_LENGTH * grad[k]
             for j in range(nq):
                 dtau[k, j] += T * dG[k, j]
-    return L
+    return L, xt, xa
 
 
 class PatellarLigament(ConstraintElement):
@@ -355,13 +344,13 @@ class PatellarLigament(ConstraintElement):
 
     def add_constraint(self, kin, multipliers, inputs, workspace, acc, m, e, derivatives):
         tib, pat = kin.tibia, kin.patella
-        xt = (tib.rotation @ self.tuberosity + tib.translation)[None]
-        xa = (pat.rotation @ self.apex + pat.translation)[None]
         dJt = tib.jacobian_derivative if derivatives else _NO_DJ
         dJp = pat.jacobian_derivative if derivatives else _NO_DJ
         T = float(multipliers[0])
-        L = _patellar_ligament_into(tib.jacobian, dJt, pat.jacobian, dJp, xt, xa, derivatives, T, self.length_m, m, e,
-                                    acc.tau, acc.dtau_dq, acc.unit_force, acc.constraint, acc.dconstraint_dq)
+        L, xt, xa = _patellar_ligament_into(tib.rotation, tib.translation, tib.jacobian, dJt, pat.rotation,
+                                            pat.translation, pat.jacobian, dJp, self.tuberosity, self.apex, derivatives,
+                                            T, self.length_m, m, e, acc.tau, acc.dtau_dq, acc.unit_force,
+                                            acc.constraint, acc.dconstraint_dq)
         return PatellarLigamentEvaluation(T, float(L), xt[0], xa[0])
 
     def columns(self, ev) -> dict:

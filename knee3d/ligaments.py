@@ -148,6 +148,16 @@ class LigamentSet:
         eps, T, dT, U = _blankevoort_kernel(ev.length, self.slack_length, self.stiffness, self.transition_strain)
         return LigamentState(ev.length, eps, T, dT, ev, float(U))
 
+    def evaluate_into(self, state: KinematicState, tau: np.ndarray, dtau: np.ndarray, derivatives: bool = True,
+                      workspace=None) -> LigamentState:
+        """:meth:`evaluate`, and the generalized force -sum T dL/dq (with ``derivatives`` its
+        q-derivative) added into ``tau`` and ``dtau`` in the same compiled call."""
+        ev = self.paths.evaluate(state, second_order=derivatives, workspace=workspace)
+        eps, T, dT, U = _blankevoort_into_kernel(ev.length, self.slack_length, self.stiffness, self.transition_strain,
+                                                 ev.jacobian, ev.hessian if derivatives else _NO_D2L, tau, dtau,
+                                                 derivatives)
+        return LigamentState(ev.length, eps, T, dT, ev, float(U))
+
 
 @dataclass(frozen=True)
 class _Path:
@@ -180,6 +190,34 @@ def _blankevoort_kernel(L, L0, k, et):
         eps[i], T[i], dT[i] = e, Ti, dTi / L0[i]
         U += L0[i] * ui
     return eps, T, dT, U
+
+
+@_jit
+def path_accumulate_kernel(T, dT, dL, d2L, tau, dtau, derivatives):
+    """Paths of length L_m(q) under tensions T_m: tau -= sum_m T_m dL_m and, with ``derivatives``,
+    dtau -= sum_m (dT_m/dL) dL_m dL_m^T + T_m d2L_m (in place; slack paths skipped)."""
+    nm, nq = dL.shape
+    for m in range(nm):
+        Tm = T[m]
+        if Tm == 0.0 and dT[m] == 0.0:
+            continue
+        for k in range(nq):
+            tau[k] -= Tm * dL[m, k]
+        if derivatives:
+            for i in range(nq):
+                a = dT[m] * dL[m, i]
+                for j in range(nq):
+                    dtau[i, j] -= a * dL[m, j] + Tm * d2L[m, i, j]
+
+
+@_jit
+def _blankevoort_into_kernel(L, L0, k, et, dL, d2L, tau, dtau, derivatives):
+    eps, T, dT, U = _blankevoort_kernel(L, L0, k, et)
+    path_accumulate_kernel(T, dT, dL, d2L, tau, dtau, derivatives)
+    return eps, T, dT, U
+
+
+_NO_D2L = np.zeros((1, 12, 12))
 
 
 @_jit
