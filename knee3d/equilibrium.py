@@ -36,7 +36,7 @@ from .elements import TibiofemoralContact as TibiofemoralContactElement
 from .errors import ContactError, EquilibriumNotConverged
 from .kinematics import FLEXION, NQ, KneeKinematics, KinematicState
 from .ligaments import LigamentSet, LigamentState
-from .model import KneeData, KneeModel
+from .model import DefaultData, KneeData, KneeModel
 from .parameters import KneeParameters
 from .problems import (ContinuationRules, EquilibriumProblem, IterationRecord, Solution, SolverOptions,  # noqa: F401
                        Status, continuation, newton)
@@ -118,7 +118,7 @@ class EquilibriumResult:
         return float(self.state.generalized_force[FLEXION]) if self.state is not None else float("nan")
 
 
-class PassiveKnee:
+class PassiveKnee(DefaultData):
     """Femur, tibia, 12 ligaments and two elastic contacts; built once (constant), evaluated with a
     :class:`~knee3d.model.KneeData` (``create_data()``) that holds the warm starts."""
 
@@ -153,7 +153,7 @@ class PassiveKnee:
     def evaluate(self, q, load: TibialLoad = TibialLoad(), gravity=None, derivatives: bool = True,
                  details: bool = True, data: KneeData | None = None) -> KneeState:
         """Generalized forces on the tibia (and their q-derivative) at configuration ``q``."""
-        data = self.create_data() if data is None else data
+        data = self.default_data() if data is None else data
         kin, acc = self.model.assemble(data, np.asarray(q, float), None, {"load": load, "gravity": gravity},
                                        derivatives)
         return self.state_of(np.asarray(q, float), kin, acc, derivatives, details)
@@ -170,7 +170,7 @@ class PassiveKnee:
     # ------------------------------------------------------------------------------------------
     def residual(self, x, flexion_rad, load=TibialLoad(), gravity=None, derivatives=True, details=False,
                  data: KneeData | None = None):
-        data = self.create_data() if data is None else data
+        data = self.default_data() if data is None else data
         ev = self.problem(flexion_rad, load, gravity).evaluate(data, x, derivatives)
         return ev.r, ev.J, self.state_of(ev.q, ev.kin, ev.acc, derivatives, details)
 
@@ -200,10 +200,10 @@ def solve_equilibrium(knee: PassiveKnee, flexion_rad: float, load: TibialLoad = 
 
     ``x0``: start for the five free coordinates (a warm start from a neighbouring solution);
     by default the tibia is seated on the femur at this angle. ``data``: the warm starts to use
-    (default: a new ``knee.create_data()``). ``strict=True`` raises
+    (default: ``knee.default_data()``, this thread's). ``strict=True`` raises
     :class:`EquilibriumNotConverged` instead of returning a non-converged result.
     """
-    data = knee.create_data() if data is None else data
+    data = knee.default_data() if data is None else data
     problem = knee.problem(flexion_rad, load, gravity)
     if x0 is None:
         try:
@@ -254,7 +254,7 @@ def solve_with_continuation(knee: PassiveKnee, flexion_rad: float, load: TibialL
     with ``LOAD_CONTINUATION``). Returns the final solve (which says whether it converged; a
     failure names the load fraction reached).
     """
-    data = knee.create_data() if data is None else data
+    data = knee.default_data() if data is None else data
     res = solve_equilibrium(knee, flexion_rad, load, x0, gravity, options, data=data)
     if res.converged or load == TibialLoad():
         return res

@@ -44,7 +44,7 @@ from .equilibrium import SEATED_GRAVITY, PassiveKnee
 from .errors import ContactError, Knee3dError, WrapError
 from .kinematics import FLEXION, NQ
 from .ligaments import LigamentSet
-from .model import Accumulator, KneeData, KneeModel
+from .model import Accumulator, DefaultData, KneeData, KneeModel
 from .muscle_parameters import EXTENSORS, FLEXORS  # noqa: F401  (re-exported)
 from .muscles import HillModel, MusclePaths, MuscleSolveError
 from .patellofemoral import PatellofemoralContact
@@ -129,7 +129,7 @@ class IsometricResult:
     patella_unloaded: bool = False
 
 
-class IsometricKnee:
+class IsometricKnee(DefaultData):
     """Tibia + patella + 12 ligaments + 2 TF contacts + 2 rigid PF contacts + patellar ligament +
     13 muscles + pad; built once (constant) from the knee, muscle and patellofemoral parameters,
     evaluated with a :class:`~knee3d.model.KneeData` (``create_data()``) holding the warm starts."""
@@ -250,7 +250,7 @@ class IsometricKnee:
     def evaluate(self, z, flexion_rad, activation, derivatives=True, details=False, data: KneeData | None = None):
         """Residual (15,), its exact Jacobian (15, 15) and (with ``details``) the state at unknowns
         ``z``, from every element of the model (``problem(...).evaluate``)."""
-        data = self.create_data() if data is None else data
+        data = self.default_data() if data is None else data
         ev = self.problem(flexion_rad, activation).evaluate(data, z, derivatives)
         return ev.r, ev.J, (self.state(ev) if details else None)
 
@@ -272,7 +272,7 @@ class IsometricKnee:
 
     def torque(self, z, flexion_rad, task: "IsometricTask", data: KneeData | None = None) -> float:
         """Dynamometer torque at unknowns ``z``: s (P g_pad + g_gravity)[flexion] (module docstring)."""
-        data = self.create_data() if data is None else data
+        data = self.default_data() if data is None else data
         q = self.q_from_z(z, flexion_rad)
         kin = self.kinematics.compute(q, False, data=data.pin)
         inputs = {"gravity": self.gravity}
@@ -422,9 +422,9 @@ def solve_isometric(knee: IsometricKnee, task: IsometricTask, flexion_rad: float
     maximum flexion near extension: statics then cannot fix the patella's pose), the tibia and
     pad are solved with the patella at a pose where every patellar force is exactly zero
     (:meth:`IsometricKnee.unloaded_problem`), and the result says ``patella_unloaded=True``.
-    ``data``: the warm starts to use (default: a new ``knee.create_data()``).
+    ``data``: the warm starts to use (default: ``knee.default_data()``, this thread's).
     """
-    data = knee.create_data() if data is None else data
+    data = knee.default_data() if data is None else data
     z0 = np.asarray(z0, float)
     if activation is None:
         activation = knee.task_activation(task, flexion_rad)

@@ -28,6 +28,7 @@ the elements.
 from __future__ import annotations
 
 import copy
+import threading
 from dataclasses import dataclass
 
 import numpy as np
@@ -198,6 +199,27 @@ class KneeModel:
             if el.name in evaluations:
                 row.update(el.columns(evaluations[el.name]))
         return row
+
+
+class DefaultData:
+    """For the knees (``PassiveKnee``, ``IsometricKnee``): ``default_data()``, this thread's data for
+    the calls that pass none, so that their warm starts carry over from call to call as a solver's
+    evaluations do. Pass ``data=`` (``create_data()``) for results independent of what was
+    evaluated before, or to share warm starts deliberately (a sweep makes its own)."""
+
+    def default_data(self) -> "KneeData":
+        local = self.__dict__.get("_thread_data")
+        if local is None:
+            local = self.__dict__.setdefault("_thread_data", threading.local())
+        d = getattr(local, "data", None)
+        if d is None:
+            d = local.data = self.create_data()
+        return d
+
+    def __getstate__(self):
+        state = dict(self.__dict__)
+        state.pop("_thread_data", None)  # (per-thread data: never pickled or copied)
+        return state
 
 
 class KneeData:

@@ -80,7 +80,7 @@ def solve_first_angle(knee: IsometricKnee, task: IsometricTask, flexion_rad: flo
                       data: KneeData | None = None) -> IsometricResult:
     """The first angle of a sweep: activation continuation from a passive start; where that fails,
     the antagonist homotopy (:func:`antagonist_homotopy`)."""
-    data = knee.create_data() if data is None else data
+    data = knee.default_data() if data is None else data
     res = _activation_continuation(knee, task, flexion_rad, options, data)
     if not res.converged and homotopy:
         alt = antagonist_homotopy(knee, task, flexion_rad, options, data)
@@ -102,7 +102,7 @@ def antagonist_homotopy(knee: IsometricKnee, task: IsometricTask, flexion_rad: f
     fails): the intermediate states only start the next solve (eps stays above the muscles'
     activation lower bound, the final solve is at max(co-contraction, that bound)). Helps where
     passive antagonists are near slack and the patella, held by a few newtons, is nearly singular."""
-    data = knee.create_data() if data is None else data
+    data = knee.default_data() if data is None else data
     target = max(task.cocontraction, knee.muscle_set.hill.minimum_activation)
     steps = [eps for eps in ANTAGONIST_HOMOTOPY if eps > target]
     if not steps:
@@ -127,7 +127,7 @@ def antagonist_homotopy(knee: IsometricKnee, task: IsometricTask, flexion_rad: f
 
 
 def _activation_continuation(knee, task, flexion_rad, options, data=None):
-    data = knee.create_data() if data is None else data
+    data = knee.default_data() if data is None else data
     try:
         z = _start(knee, task, flexion_rad)
         act = knee.task_activation(task, flexion_rad)
@@ -204,7 +204,7 @@ ANGLE_CONTINUATION = ContinuationRules(max_failures=3, predictor="secant", retry
 def _continue(knee, task, history, rad, options, max_halvings=3, data: KneeData | None = None):
     """From the last converged angle to ``rad`` (:data:`ANGLE_CONTINUATION`; a solution that jumps
     off its predicted branch, :func:`jumped`, is a failure)."""
-    data = knee.create_data() if data is None else data
+    data = knee.default_data() if data is None else data
 
     def solve(a, z0):
         return solve_isometric(knee, task, a, z0, activation=knee.task_activation(task, a), options=options,

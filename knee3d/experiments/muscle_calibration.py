@@ -172,8 +172,7 @@ def activity_residuals(trial):
                 rows.append(np.zeros(len(knee.muscle_names)))
                 jac.append(np.zeros((len(knee.muscle_names), n_x)))
                 continue
-            paths = knee.paths.evaluate(st.kinematics, second_order=False)
-            ln, dln = fiber_length_parameter_derivatives(knee.hill, knee.muscle_set, paths.length, st.activation)
+            ln, dln = fiber_length_parameter_derivatives(knee.hill, knee.muscle_set, st.muscle_lengths, st.activation)
             agonist = st.activation >= 0.5
             slack = ~np.isfinite(ln)
             below, above = np.nan_to_num(lo - ln, nan=0.0), np.nan_to_num(ln - hi, nan=0.0)
@@ -188,11 +187,10 @@ def activity_residuals(trial):
 def torque_derivatives(knee: IsometricKnee, result) -> np.ndarray:
     """d(torque)/dx (n_x,) at a converged equilibrium, x = the calibration scales at the knee's
     current muscles (implicit function theorem, see the module docstring)."""
-    st = result.state
-    paths = knee.paths.evaluate(st.kinematics, second_order=False)
-    dF = tendon_force_parameter_derivatives(knee.hill, knee.muscle_set, paths.length, st.activation)
+    st = result.state  # (the solution's own muscle paths: L and r = -dL/dq)
+    dF = tendon_force_parameter_derivatives(knee.hill, knee.muscle_set, st.muscle_lengths, st.activation)
     dR = np.zeros((15, dF.shape[1]))
-    dR[:12] = -(paths.jacobian.T @ dF)  # tau_m = -F dL/dq
+    dR[:12] = st.muscle_moment_arms.T @ dF  # tau_m = -F dL/dq = F r
     dz = equilibrium_sensitivity(knee, result, dR)
     return torque_gradient(knee, result) @ dz
 
@@ -208,6 +206,9 @@ class TorqueModel:
         self.options = options
         self.accepted = None  # (x, knee, results per task)
         self.failed = 0
+        # one data per task: every trial's knee has the same elements (with_muscles shares the paths), so
+        # its warm starts carry from one trial to the next as they did within a sweep
+        self.data = {task: self.knee.create_data() for task in TASKS}
 
     def solve(self, x, cold_fallback=True):
         """(torques per task with NaN where an angle failed, trial) for scales ``x``; ``trial`` can be
@@ -240,7 +241,7 @@ class TorqueModel:
     def _warm(self, knee, task, prev):
         try:
             res = solve_isometric(knee, task, prev.flexion_rad, prev.z, activation=prev.state.activation,
-                                  options=self.options)
+                                  options=self.options, data=self.data[task.name])
         except (ContactError, MuscleSolveError) as exc:
             return failed_result(knee, task, prev.flexion_rad, prev.z, str(exc))
         if res.converged and jumped(res.z, prev.z):  # another branch: let the continuation sweep decide
