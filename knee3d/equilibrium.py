@@ -90,7 +90,7 @@ class KneeState:
     energy: float  # ligaments + contact (J)
 
 
-@dataclass
+@dataclass(frozen=True)
 class EquilibriumResult:
     flexion_rad: float
     q: np.ndarray
