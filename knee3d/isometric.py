@@ -242,9 +242,10 @@ class IsometricKnee(DefaultData):
         return self.activation(task, ma)
 
     def q_from_z(self, z, flexion_rad) -> np.ndarray:
-        q = np.zeros(NQ)
-        q[Q_FREE] = z[:11]
-        q[FLEXION] = flexion_rad
+        """The configuration of unknowns z at ``flexion_rad`` (the problem's map, by coordinate name)."""
+        q = self._template.q_template.copy()
+        q[self._template.free] = np.asarray(z, float)[:self._template.n_free]
+        q[self.model.coordinate("tibia_flexion")] = flexion_rad
         return q
 
     def evaluate(self, z, flexion_rad, activation, derivatives=True, details=False, data: KneeData | None = None):
