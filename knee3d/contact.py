@@ -158,6 +158,12 @@ class ContactState:
     dpoints_dq: np.ndarray | None  # (2, 3, nq) motion of the femoral contact point
 
 
+# the fields ``with_details`` fills in, before it does (shared, read-only)
+_NAN_2, _NAN_2x2, _NAN_2x2x3 = np.full(2, np.nan), np.full((2, 2), np.nan), np.full((2, 2, 3), np.nan)
+for _a in (_NAN_2, _NAN_2x2, _NAN_2x2x3):
+    _a.setflags(write=False)
+
+
 @functools.lru_cache(maxsize=64)
 def _condyle_samples(center, semi_axes):
     """Surface points of a condyle ellipsoid (40 x 80 grid) with their outward unit normals (read-only)."""
@@ -244,9 +250,8 @@ class TibiofemoralContact:
             self._crushed(crushed, depth[crushed])
         if not derivatives:
             df = dx = None
-        nan2 = np.full((2, 2), np.nan)
-        state = ContactState(xs, xs + depth[:, None] * normals, normals, depth, depth / self.layer_thickness, nan2,
-                             np.full((2, 2, 3), np.nan), F, nan2.copy(), np.full(2, np.nan), peak, float(U), f, df, dx)
+        state = ContactState(xs, xs + depth[:, None] * normals, normals, depth, depth / self.layer_thickness,
+                             _NAN_2x2, _NAN_2x2x3, F, _NAN_2x2, _NAN_2, peak, float(U), f, df, dx)
         return self.with_details(state) if details else state
 
     def with_details(self, state: ContactState) -> ContactState:

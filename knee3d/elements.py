@@ -127,8 +127,8 @@ class Muscles(ForceElement):
 
     def add(self, kin, inputs, workspace, acc, derivatives):
         p = self.paths.evaluate(kin, second_order=derivatives, workspace=workspace)
-        act = inputs["activation"]
-        h = self.hill.solve(p.length, act)
+        act = inputs["activation"]  # (checked once, where the problem took it)
+        h = self.hill.solve(p.length, act, check=False)
         path_accumulate_kernel(h.tendon_force, h.dforce_dlength, p.jacobian, p.hessian if derivatives else _NO_D2L,
                                acc.tau, acc.dtau_dq, derivatives)
         return MuscleEvaluation(p, h, act)

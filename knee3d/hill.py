@@ -60,6 +60,13 @@ class HillSolution:
     iterations: int
 
 
+def check_activation(a) -> None:
+    """Raise ValueError unless every activation lies in [0, 1]."""
+    values = np.asarray(a, float).ravel().tolist()  # (a few values: Python's min/max beat numpy's reductions)
+    if values and not (min(values) >= 0 and max(values) <= 1):
+        raise ValueError("activation must lie in [0, 1]")
+
+
 class HillModel:
     """Isometric musculotendon equilibrium of all muscles of a :class:`MuscleSet`, vectorized.
 
@@ -116,7 +123,7 @@ class HillModel:
         return (out, d) if derivative else out
 
     def solve(self, length, activation, tol: float = 1e-10, max_iter: int = 100,
-              strict: bool = True) -> HillSolution:
+              strict: bool = True, check: bool = True) -> HillSolution:
         """Solve f(F_T, L_MT, a) = 0 for F_T for all muscles at once (safeguarded Newton).
 
         Bracket [0, F0 (L_MT/l_Ts - 1)/eps0_T] (f < 0 at the low end, > 0 at the high end, where the
@@ -127,8 +134,8 @@ class HillModel:
         """
         L = np.asarray(length, float)
         a = np.asarray(activation, float)
-        if a.size and (a.min() < 0 or a.max() > 1):
-            raise ValueError("activation must lie in [0, 1]")
+        if check:  # (``check=False``: the caller checked the activation once, e.g. a problem's input)
+            check_activation(a)
         # F0 and lts are read at every call (the muscle calibration changes them in place)
         F0, l0, lts, width = (np.asarray(v, float) for v in (self.F0, self.l0, self.lts, self.width))
         if L.shape != F0.shape:

@@ -46,6 +46,7 @@ from .kinematics import FLEXION, NQ
 from .ligaments import LigamentSet
 from .model import Accumulator, DefaultData, KneeData, KneeModel
 from .muscle_parameters import EXTENSORS, FLEXORS  # noqa: F401  (re-exported)
+from .hill import check_activation
 from .muscles import HillModel, MusclePaths, MuscleSolveError
 from .patellofemoral import PatellofemoralContact
 from .problems import EquilibriumProblem, SolverOptions, Solution, Status, newton
@@ -201,8 +202,13 @@ class IsometricKnee(DefaultData):
         """The isometric equilibrium at ``flexion_rad`` with the muscles at ``activation`` (a copy of one
         problem built with the knee: free every coordinate but the tibial flexion, all twelve rows
         balanced, every multiplier and constraint equation)."""
+        a = np.asarray(activation, float)
+        if a.shape != (len(self.muscle_names),):
+            raise Knee3dError(f"activation: need {len(self.muscle_names)} values ({', '.join(self.muscle_names)}), "
+                              f"got shape {a.shape}")
+        check_activation(a)
         p = self._template.with_prescribed(tibia_flexion=float(flexion_rad))
-        p.inputs = {"activation": np.asarray(activation, float), "gravity": self.gravity}
+        p.inputs = {"activation": a, "gravity": self.gravity}
         return p
 
     @staticmethod
