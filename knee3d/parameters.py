@@ -22,8 +22,6 @@ from pathlib import Path
 import numpy as np
 
 from .path_parameters import parse_wrap_object
-# TomlTable, packaged_file and read_toml live in toml_io; they are also importable from here for the
-# patellofemoral loader (patellar_facets.py) until it imports them from toml_io
 from .toml_io import TomlTable, check_table, data_file, field_error, packaged_file, read_toml
 
 # Kim's (1998) 12 bundles, the default knee's; a knee file may hold others too (e.g. the posterolateral

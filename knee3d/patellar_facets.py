@@ -15,7 +15,7 @@ from pathlib import Path
 import numba
 import numpy as np
 
-from .parameters import TomlTable, packaged_file, read_toml
+from .toml_io import TomlTable, packaged_file, read_toml
 from .trochlea import EXPONENTS, PolarQuarticSurface
 
 # compiled kernels (numba; cached on disk), on scalars and small fixed-size arrays
@@ -30,7 +30,7 @@ _MAX_FACET_CURVATURE = 1000.0  # 1/m: a facet more curved than a 1 mm radius is 
 # ----------------------------------------------------------------------------------------------
 # curved facets: compiled kernel of the second-order facet
 @_jit
-def _facet_into(pw, Ew, k, u, v, y, yu, n, nu):
+def facet_into(pw, Ew, k, u, v, y, yu, n, nu):
     """The facet graph at (u, v), in world: y, y_u (3, 2), unit normal n and dn/du (3, 2), written in
     place; returns W = |m|. ``Ew`` columns (e_u, e_v, n0) (orthonormal, right-handed), ``pw`` the facet
     point, ``k`` = (k_uu, k_uv, k_vv):
@@ -61,7 +61,7 @@ def _facet_into(pw, Ew, k, u, v, y, yu, n, nu):
 
 
 @_jit
-def _in_convex_polygon(u, v, pu, pv):
+def in_convex_polygon(u, v, pu, pv):
     """(u, v) inside (or on) the counter-clockwise convex polygon (pu, pv)."""
     m = pu.shape[0]
     for i in range(m):
@@ -243,7 +243,7 @@ def load_patellofemoral(path: str | Path | None = None) -> PatellofemoralGeometr
     g = top.table("groove")
     thickness = g.number("femoral_cartilage_thickness_m")
     if not 0.0 <= thickness < 0.01:
-        raise g._err("femoral_cartilage_thickness_m", f"must lie in [0, 0.01) m, got {thickness}")
+        raise g.error("femoral_cartilage_thickness_m", f"must lie in [0, 0.01) m, got {thickness}")
     axis = g.vector("axis_point_m", 2)
     grooves = []
     for name in FACETS:
@@ -252,10 +252,10 @@ def load_patellofemoral(path: str | Path | None = None) -> PatellofemoralGeometr
         z_range = t.vector("z_range_m", 2)
         for key, r in (("theta_range_rad", theta_range), ("z_range_m", z_range)):
             if not r[0] < r[1]:
-                raise t._err(key, f"must be increasing, got {list(r)}")
+                raise t.error(key, f"must be increasing, got {list(r)}")
         st = t.vector("support_theta_rad", len(t.raw.get("support_theta_rad", ())) or 1)
         if len(st) < 2 or not all(a < b for a, b in zip(st[:-1], st[1:])):
-            raise t._err("support_theta_rad", "must hold at least 2 increasing angles")
+            raise t.error("support_theta_rad", "must hold at least 2 increasing angles")
         zlo, zhi = t.vector("support_z_min_m", len(st)), t.vector("support_z_max_m", len(st))
         surf = PolarQuarticSurface(name, axis, t.number("theta_center_rad"), t.number("theta_scale_rad", positive=True),
                                    t.number("z_center_m"), t.number("z_scale_m", positive=True),
@@ -272,15 +272,15 @@ def load_patellofemoral(path: str | Path | None = None) -> PatellofemoralGeometr
         t = f.table(name)
         normal = t.vector("normal", 3)
         if abs(math.hypot(*normal) - 1.0) > 1e-6:
-            raise t._err("normal", f"must be a unit vector, |n| = {math.hypot(*normal)}")
+            raise t.error("normal", f"must be a unit vector, |n| = {math.hypot(*normal)}")
         u_axis = t.vector("u_axis", 3)
         if abs(math.hypot(*u_axis) - 1.0) > 1e-6:
-            raise t._err("u_axis", f"must be a unit vector, |e_u| = {math.hypot(*u_axis)}")
+            raise t.error("u_axis", f"must be a unit vector, |e_u| = {math.hypot(*u_axis)}")
         if abs(float(np.dot(u_axis, normal))) > 1e-6:
-            raise t._err("u_axis", f"must lie in the tangent plane (normal to n), e_u . n = {np.dot(u_axis, normal):.3g}")
+            raise t.error("u_axis", f"must lie in the tangent plane (normal to n), e_u . n = {np.dot(u_axis, normal):.3g}")
         curv = t.vector("curvatures_per_m", 3)
         if max(abs(c) for c in curv) > _MAX_FACET_CURVATURE:
-            raise t._err("curvatures_per_m", f"must lie within +-{_MAX_FACET_CURVATURE:g} 1/m (radius >= "
+            raise t.error("curvatures_per_m", f"must lie within +-{_MAX_FACET_CURVATURE:g} 1/m (radius >= "
                          f"{1e3 / _MAX_FACET_CURVATURE:g} mm), got {list(curv)}")
         m = len(t.raw.get("outline_u_m", ()))
         ou = t.vector("outline_u_m", max(m, 3))
@@ -288,10 +288,10 @@ def load_patellofemoral(path: str | Path | None = None) -> PatellofemoralGeometr
         cr = [(ou[(i + 1) % m] - ou[i]) * (ov[(i + 2) % m] - ov[(i + 1) % m])
               - (ov[(i + 1) % m] - ov[i]) * (ou[(i + 2) % m] - ou[(i + 1) % m]) for i in range(m)]
         if min(cr) <= 0:
-            raise t._err("outline_u_m", "outline must be a counter-clockwise convex polygon")
+            raise t.error("outline_u_m", "outline must be a counter-clockwise convex polygon")
         facet = FacetSurface(name, t.vector("point_m", 3), normal, u_axis, curv, ou, ov)
         if not facet.contains(0.0, 0.0):
-            raise t._err("outline_u_m", "outline must contain the facet point (u = v = 0)")
+            raise t.error("outline_u_m", "outline must contain the facet point (u = v = 0)")
         t.number("rms_m")  # fit report, kept in the file for the reader
         t.number("max_abs_error_m")
         t.done()
@@ -313,13 +313,13 @@ def load_patellofemoral(path: str | Path | None = None) -> PatellofemoralGeometr
                                         t.number("stiffness", positive=True), t.number("reference_strain"),
                                         t.number("reference_length_m", positive=True)))
         if not stabs[-1].reference_strain > -1.0:
-            raise t._err("reference_strain", f"must exceed -1, got {stabs[-1].reference_strain}")
+            raise t.error("reference_strain", f"must exceed -1, got {stabs[-1].reference_strain}")
         t.done()
     s.done()
     top.done()
     geo = PatellofemoralGeometry(thickness, tuple(grooves), tuple(facets), lig, tuple(stabs), where)
     angle = math.degrees(geo.interfacet_angle_rad)
     if abs(angle - raw["facets"]["interfacet_angle_deg"]) > 1e-3:
-        raise f._err("interfacet_angle_deg", f"says {raw['facets']['interfacet_angle_deg']} deg but the normals "
+        raise f.error("interfacet_angle_deg", f"says {raw['facets']['interfacet_angle_deg']} deg but the normals "
                      f"make {angle:.4f} deg")
     return geo

@@ -53,12 +53,12 @@ from .errors import ContactError
 from .kinematics import KinematicState, cross
 from .workspace import WarmStart
 from .patellar_facets import (DEFAULT_FILE, FACETS, FLAT_FILE, FacetSurface,  # noqa: F401  (re-exported)
-                              PatellarLigament, PatellarStabilizer, PatellofemoralGeometry, _facet_into,
-                              _in_convex_polygon, default_patellofemoral_path, flat_patellofemoral_path,
+                              PatellarLigament, PatellarStabilizer, PatellofemoralGeometry, facet_into,
+                              in_convex_polygon, default_patellofemoral_path, flat_patellofemoral_path,
                               load_patellofemoral)
 from .surfaces import eigh_2x2_kernel
-from .trochlea import (EXPONENTS, PolarQuarticSurface, _cross3, _groove_curvatures,  # noqa: F401  (re-exported)
-                       _groove_shape, _point_derivatives_into)
+from .trochlea import (EXPONENTS, PolarQuarticSurface, cross3, groove_curvatures,  # noqa: F401  (re-exported)
+                       groove_shape, point_derivatives_into)
 
 _TOL_TANGENT = 1e-12  # |t . n| / |t| at convergence
 _MAX_STEP_THETA = 0.15  # rad per Newton step
@@ -107,7 +107,7 @@ def _solve_2x2(a00, a01, a10, a11, b0, b1):
 @_jit
 def _groove_eval(par, n, u, x, xu, xuu):
     """phi = n . x, r = n . x_u (2), |x_u| per column (2), writing x, x_u, x_uu."""
-    _point_derivatives_into(par, u[0], u[1], x, xu, xuu)
+    point_derivatives_into(par, u[0], u[1], x, xu, xuu)
     phi = x[0] * n[0] + x[1] * n[1] + x[2] * n[2]
     r0 = n[0] * xu[0, 0] + n[1] * xu[1, 0] + n[2] * xu[2, 0]
     r1 = n[0] * xu[0, 1] + n[1] * xu[1, 1] + n[2] * xu[2, 1]
@@ -192,7 +192,7 @@ def _is_convex(par, n, u):
     x = np.empty(3)
     xu = np.empty((3, 2))
     xuu = np.empty((3, 2, 2))
-    _point_derivatives_into(par, u[0], u[1], x, xu, xuu)
+    point_derivatives_into(par, u[0], u[1], x, xu, xuu)
     a00, a01, a11 = _relative_hessian_2x2(n, xuu)
     return _min_eig_2x2(a00, a01, a11) > 0
 
@@ -268,12 +268,12 @@ def _pf_gap_derivatives(n, x, xu, xuu, J, dJ, flat, dg, d2g, dxq):
             continue
         nc = (n[c, 0], n[c, 1], n[c, 2])
         xc = (x[c, 0], x[c, 1], x[c, 2])
-        xn = _cross3(xc, nc)
+        xn = cross3(xc, nc)
         for k in range(nq):
             dg[c, k] = -((nc[0] * J[0, k] + nc[1] * J[1, k] + nc[2] * J[2, k])
                          + (xn[0] * J[3, k] + xn[1] * J[4, k] + xn[2] * J[5, k]))
             w = (J[3, k], J[4, k], J[5, k])
-            dn[k, 0], dn[k, 1], dn[k, 2] = _cross3(w, nc)
+            dn[k, 0], dn[k, 1], dn[k, 2] = cross3(w, nc)
         a00, a01, a11 = _relative_hessian_2x2(n[c], xuu[c])
         for j in range(nq):
             b0 = -(dn[j, 0] * xu[c, 0, 0] + dn[j, 1] * xu[c, 1, 0] + dn[j, 2] * xu[c, 2, 0])
@@ -281,8 +281,8 @@ def _pf_gap_derivatives(n, x, xu, xuu, J, dJ, flat, dg, d2g, dxq):
             du0, du1, _ = _solve_2x2(a00, a01, a01, a11, b0, b1)
             for i in range(3):
                 dxq[c, i, j] = xu[c, i, 0] * du0 + xu[c, i, 1] * du1
-            p = _cross3((dxq[c, 0, j], dxq[c, 1, j], dxq[c, 2, j]), nc)
-            q = _cross3(xc, (dn[j, 0], dn[j, 1], dn[j, 2]))
+            p = cross3((dxq[c, 0, j], dxq[c, 1, j], dxq[c, 2, j]), nc)
+            q = cross3(xc, (dn[j, 0], dn[j, 1], dn[j, 2]))
             dxn[j, 0], dxn[j, 1], dxn[j, 2] = p[0] + q[0], p[1] + q[1], p[2] + q[2]
         _gap_hessian_into(J, dJ, dn, nc, xn, dxn, d2g[c])
 
@@ -307,8 +307,8 @@ def _pair_residual(par, pw, Ew, k, s, x, xu, xuu, y, yu, n, nu, F, scale):
     """The contact conditions of a groove point x(theta, z) and a facet point y(u, v), s = (theta, z, u, v)
     (Kim 1998 eqs. 1-2): F = [n(y) . x_theta, n(y) . x_z, y_u . (x - y), y_v . (x - y)], written in
     place with the scales |x_theta|, |x_z|, |y_u|, |y_v|; the evaluated geometry too."""
-    _point_derivatives_into(par, s[0], s[1], x, xu, xuu)
-    _facet_into(pw, Ew, k, s[2], s[3], y, yu, n, nu)
+    point_derivatives_into(par, s[0], s[1], x, xu, xuu)
+    facet_into(pw, Ew, k, s[2], s[3], y, yu, n, nu)
     for a in range(2):
         F[a] = n[0] * xu[0, a] + n[1] * xu[1, a] + n[2] * xu[2, a]
         F[2 + a] = yu[0, a] * (x[0] - y[0]) + yu[1, a] * (x[1] - y[1]) + yu[2, a] * (x[2] - y[2])
@@ -440,7 +440,7 @@ def _relative_curvatures(par, x, yu, k, W):
     a contact pair: the sum of the two second fundamental forms (each convex positive) on the groove's
     tangent basis T. The facet's, II_f = [-n . y_cd] = [k_cd] / W on (u, v), is carried to T by
     M = T^T [y_u y_v]: K_f = M^-T II_f M^-1."""
-    s00, s01, s11, T = _groove_shape(par, x)
+    s00, s01, s11, T = groove_shape(par, x)
     m00 = T[0, 0] * yu[0, 0] + T[1, 0] * yu[1, 0] + T[2, 0] * yu[2, 0]
     m01 = T[0, 0] * yu[0, 1] + T[1, 0] * yu[1, 1] + T[2, 0] * yu[2, 1]
     m10 = T[0, 1] * yu[0, 0] + T[1, 1] * yu[1, 0] + T[2, 1] * yu[2, 0]
@@ -472,8 +472,8 @@ def _pair_is_convex(par, pw, Ew, k, s):
     """k1 > 0 of :func:`_relative_curvatures` at s: a strict local deepest pair (unique contact)."""
     x, xu, xuu = np.empty(3), np.empty((3, 2)), np.empty((3, 2, 2))
     y, yu, n, nu = np.empty(3), np.empty((3, 2)), np.empty(3), np.empty((3, 2))
-    _point_derivatives_into(par, s[0], s[1], x, xu, xuu)
-    W = _facet_into(pw, Ew, k, s[2], s[3], y, yu, n, nu)
+    point_derivatives_into(par, s[0], s[1], x, xu, xuu)
+    W = facet_into(pw, Ew, k, s[2], s[3], y, yu, n, nu)
     kr, _, _ = _relative_curvatures(par, x, yu, k, W)
     return kr[0] > 0
 
@@ -509,7 +509,7 @@ def _pf_find_curved(par, pw, Ew, k, warm, has_warm, sample_u, sample_x, max_iter
             if not okg:
                 break
             x, xu, xuu = np.empty(3), np.empty((3, 2)), np.empty((3, 2, 2))
-            _point_derivatives_into(par, ug[0], ug[1], x, xu, xuu)
+            point_derivatives_into(par, ug[0], ug[1], x, xu, xuu)
             s0[0], s0[1] = ug[0], ug[1]
             s0[2] = Ew[0, 0] * (x[0] - pw[0]) + Ew[1, 0] * (x[1] - pw[1]) + Ew[2, 0] * (x[2] - pw[2])
             s0[3] = Ew[0, 1] * (x[0] - pw[0]) + Ew[1, 1] * (x[1] - pw[1]) + Ew[2, 1] * (x[2] - pw[2])
@@ -561,7 +561,7 @@ def _pf_gap_derivatives_curved(par, pw, Ew, k, s, J, dJ, c, dg, d2g, dxq):
     xc = (x[0], x[1], x[2])
     yc = (y[0], y[1], y[2])
     r = (x[0] - y[0], x[1] - y[1], x[2] - y[2])
-    xn = _cross3(xc, nc)
+    xn = cross3(xc, nc)
     dn = np.empty((nq, 3))
     dxn = np.empty((nq, 3))
     b = np.empty(4)
@@ -571,20 +571,20 @@ def _pf_gap_derivatives_curved(par, pw, Ew, k, s, J, dJ, c, dg, d2g, dxq):
     for j in range(nq):
         w = (J[3, j], J[4, j], J[5, j])
         vj = (J[0, j], J[1, j], J[2, j])
-        wn = _cross3(w, nc)
-        wy = _cross3(w, yc)
+        wn = cross3(w, nc)
+        wy = cross3(w, yc)
         dy = (vj[0] + wy[0], vj[1] + wy[1], vj[2] + wy[2])
         for a in range(2):
             b[a] = -(wn[0] * xu[0, a] + wn[1] * xu[1, a] + wn[2] * xu[2, a])
-            wyc = _cross3(w, (yu[0, a], yu[1, a], yu[2, a]))
+            wyc = cross3(w, (yu[0, a], yu[1, a], yu[2, a]))
             b[2 + a] = -((wyc[0] * r[0] + wyc[1] * r[1] + wyc[2] * r[2])
                          - (yu[0, a] * dy[0] + yu[1, a] * dy[1] + yu[2, a] * dy[2]))
         _lu4_solve(Js, piv, b)
         for i in range(3):
             dxq[c, i, j] = xu[i, 0] * b[0] + xu[i, 1] * b[1]
             dn[j, i] = wn[i] + nu[i, 0] * b[2] + nu[i, 1] * b[3]
-        p = _cross3((dxq[c, 0, j], dxq[c, 1, j], dxq[c, 2, j]), nc)
-        q = _cross3(xc, (dn[j, 0], dn[j, 1], dn[j, 2]))
+        p = cross3((dxq[c, 0, j], dxq[c, 1, j], dxq[c, 2, j]), nc)
+        q = cross3(xc, (dn[j, 0], dn[j, 1], dn[j, 2]))
         dxn[j, 0], dxn[j, 1], dxn[j, 2] = p[0] + q[0], p[1] + q[1], p[2] + q[2]
     _gap_hessian_into(J, dJ, dn, nc, xn, dxn, d2g[c])
 
@@ -786,7 +786,7 @@ def _pf_state(R, t, J, dJ, derivatives, frames_body, points_body, curvatures, fl
             return n, y, s, found, iters, last, x, gap, within, curv, dirs, dg, d2g, dx, fwithin
         found[i] = True
         s[i, 0], s[i, 1] = ui[0], ui[1]
-        _point_derivatives_into(par2[i], ui[0], ui[1], x[i], xu[i], xuu[i])
+        point_derivatives_into(par2[i], ui[0], ui[1], x[i], xu[i], xuu[i])
         if flat[i]:
             gap[i] = n[i, 0] * (x[i, 0] - p[i, 0]) + n[i, 1] * (x[i, 1] - p[i, 1]) + n[i, 2] * (x[i, 2] - p[i, 2])
             for a in range(3):
@@ -794,10 +794,10 @@ def _pf_state(R, t, J, dJ, derivatives, frames_body, points_body, curvatures, fl
             for c in range(2):
                 s[i, 2 + c] = Ew[i, 0, c] * (y[i, 0] - p[i, 0]) + Ew[i, 1, c] * (y[i, 1] - p[i, 1]) + \
                     Ew[i, 2, c] * (y[i, 2] - p[i, 2])
-            k, d1, d2 = _groove_curvatures(par2[i], x[i])
+            k, d1, d2 = groove_curvatures(par2[i], x[i])
         else:
             s[i, 2], s[i, 3] = ui[2], ui[3]
-            W = _facet_into(p[i], Ew[i], curvatures[i], ui[2], ui[3], y[i], yu, n[i], nu)
+            W = facet_into(p[i], Ew[i], curvatures[i], ui[2], ui[3], y[i], yu, n[i], nu)
             gap[i] = n[i, 0] * (x[i, 0] - y[i, 0]) + n[i, 1] * (x[i, 1] - y[i, 1]) + n[i, 2] * (x[i, 2] - y[i, 2])
             k, d1, d2 = _relative_curvatures(par2[i], x[i], yu, curvatures[i], W)
             if derivatives:
@@ -806,7 +806,7 @@ def _pf_state(R, t, J, dJ, derivatives, frames_body, points_body, curvatures, fl
         within[i] = _within(ui[0], ui[1], theta_range[i, 0], theta_range[i, 1], support_theta[so:se],
                             support_lo[so:se], support_hi[so:se])
         oo, oe = outline_off[i], outline_off[i + 1]
-        fwithin[i] = _in_convex_polygon(s[i, 2], s[i, 3], outline_u[oo:oe], outline_v[oo:oe])
+        fwithin[i] = in_convex_polygon(s[i, 2], s[i, 3], outline_u[oo:oe], outline_v[oo:oe])
         for a in range(3):
             dirs[i, 0, a] = d1[a]
             dirs[i, 1, a] = d2[a]

@@ -153,7 +153,6 @@ class TomlTable:
         """The error to raise about ``key`` of this table (for the checks a loader adds)."""
         return field_error(self.where, self.field(key), msg)
 
-    _err = error  # the old private name, still used by the patellofemoral loader (tests/test_layering.py)
 
     def _pop(self, key, what="missing"):
         if key not in self.raw:

@@ -184,7 +184,7 @@ def _p4_many(par, theta, z):
 
 
 @_jit
-def _point_derivatives_into(par, theta, z, x, xu, xuu):
+def point_derivatives_into(par, theta, z, x, xu, xuu):
     """x (3,), x_u (3, 2), x_uu (3, 2, 2) of the parametric groove at (theta, z), written in place."""
     P, Pt, Pz, Ptt, Ptz, Pzz = _p4(par, theta, z)
     c, sn = math.cos(theta), math.sin(theta)
@@ -217,20 +217,20 @@ def _point_derivatives_many(par, theta, z):
     xu = np.empty((n, 3, 2))
     xuu = np.empty((n, 3, 2, 2))
     for k in range(n):
-        _point_derivatives_into(par, theta[k], z[k], x[k], xu[k], xuu[k])
+        point_derivatives_into(par, theta[k], z[k], x[k], xu[k], xuu[k])
     return x, xu, xuu
 
 
 @_jit
-def _cross3(a, b):
+def cross3(a, b):
     return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
 
 
 @_jit
-def _groove_curvatures(par, x):
+def groove_curvatures(par, x):
     """Principal curvatures k1 <= k2 and directions of the implicit groove f = rho - P4 at x
     (PolarQuarticSurface.gradient/hessian and _principal_curvatures, as one kernel)."""
-    s00, s01, s11, T = _groove_shape(par, x)
+    s00, s01, s11, T = groove_shape(par, x)
     w0, w1, v00, v10, v01, v11 = eigh_2x2_kernel(s00, s01, s11)  # (numpy.linalg.eigh: lower triangle)
     k = np.empty(2)
     k[0], k[1] = w0, w1
@@ -243,7 +243,7 @@ def _groove_curvatures(par, x):
 
 
 @_jit
-def _groove_shape(par, x):
+def groove_shape(par, x):
     """The groove's second fundamental form at x on an orthonormal tangent basis T (3, 2) of its implicit
     normal (Goldman 2005: T^T H T / |grad f|, convex positive): returns (S00, S01, S11, T)."""
     dx, dy = x[0] - par[4], x[1] - par[5]
@@ -268,10 +268,10 @@ def _groove_shape(par, x):
     gn = math.sqrt(g[0] * g[0] + g[1] * g[1] + g[2] * g[2])
     nn = (g[0] / gn, g[1] / gn, g[2] / gn)
     helper = (0.0, 0.0, 1.0) if abs(nn[2]) < 0.9 else (1.0, 0.0, 0.0)
-    c1 = _cross3(nn, helper)
+    c1 = cross3(nn, helper)
     l1 = math.sqrt(c1[0] * c1[0] + c1[1] * c1[1] + c1[2] * c1[2])
     t1 = (c1[0] / l1, c1[1] / l1, c1[2] / l1)
-    t2 = _cross3(nn, t1)
+    t2 = cross3(nn, t1)
     T = np.empty((3, 2))
     for i in range(3):
         T[i, 0] = t1[i]

@@ -48,12 +48,7 @@ LAYER = {
 # (file, private name) pairs. Empty this set as they are fixed: the test fails both for a violation not
 # listed here and for a listed one that no longer exists, so the list cannot rot.
 KNOWN_VIOLATIONS = {
-    # g._err, t._err of toml_io.TomlTable (public: TomlTable.error)
-    ("knee3d/patellar_facets.py", "_err"),
-    # the split of f6b5ed4 (a pure move): kernels of trochlea.py and patellar_facets.py ...
-    *(("knee3d/patellofemoral.py", n) for n in ("_cross3", "_facet_into", "_groove_curvatures", "_groove_shape",
-                                                "_in_convex_polygon", "_point_derivatives_into")),
-    # ... of path_segments.py, banded.py, wrap_cylinder.py and wrap_ellipsoid.py ...
+    # the split of f6b5ed4 (a pure move): kernels of path_segments.py, banded.py, wrap_cylinder.py and wrap_ellipsoid.py ...
     *(("knee3d/paths.py", n) for n in (
         "_ELLIPSOID_SIDES", "_QUADRANTS", "_band_back_cols", "_band_cholesky", "_band_forward_cols", "_chart_matrix",
         "_cylinder_kernel", "_dense_hessian", "_ell_derivatives", "_ell_final_into", "_ell_model_into",

@@ -382,7 +382,7 @@ def test_facet_surface_derivatives_normal_and_curvature(curved, side, rng):
     """y(u, v) of the facet graph: its point and normal at (0, 0), tangents normal to normal_at, the second
     derivatives n0 . y_ab = -k_ab (curvatures at the point), the compiled kernel's y, y_u, n and dn/du against
     the numpy methods and central differences."""
-    from knee3d.patellofemoral import _facet_into
+    from knee3d.patellofemoral import facet_into
     f = curved.facet(side)
     np.testing.assert_allclose(f.point(0.0, 0.0), f.point_m, atol=1e-17)
     np.testing.assert_allclose(f.normal_at(0.0, 0.0), f.normal, atol=1e-16)
@@ -405,7 +405,7 @@ def test_facet_surface_derivatives_normal_and_curvature(curved, side, rng):
         np.testing.assert_allclose([fu @ n, fv @ n], 0.0, atol=1e-9)
         np.testing.assert_allclose(np.cross(fu, fv) / np.linalg.norm(np.cross(fu, fv)), n, atol=1e-8)
         y, yu, nk, nu = np.empty(3), np.empty((3, 2)), np.empty(3), np.empty((3, 2))
-        W = _facet_into(np.asarray(f.point_m), E, np.asarray(f.curvatures_per_m), u, v, y, yu, nk, nu)
+        W = facet_into(np.asarray(f.point_m), E, np.asarray(f.curvatures_per_m), u, v, y, yu, nk, nu)
         np.testing.assert_allclose(y, f.point(u, v), atol=1e-17)
         np.testing.assert_allclose(nk, n, atol=1e-15)
         np.testing.assert_allclose(yu, np.stack([fu, fv], 1), atol=1e-8)
