@@ -8,7 +8,8 @@ The baseline is checked out into a temporary git worktree (its numba kernels com
 minute or two). One timing script runs in both trees, alternately, each in a fresh process with BLAS
 on one thread. The table gives the best of each tree's rounds:
 * the isometric residual + exact Jacobian at 45 deg (maximum extension);
-* a warm-started isometric equilibrium at 45 deg from the 44 deg solution;
+* a warm-started isometric equilibrium at 45 deg from the 44 deg solution, the inner solvers' warm
+  starts restored to their state there before every solve (so that both trees start alike);
 * 91-angle isometric sweeps (0-90 deg) of both tasks;
 * a passive equilibrium warm-started 1 deg away, and a 91-angle passive path.
 Both trees' results must agree (torque at 45 deg, to 1e-6 N m) for the comparison to mean anything.
@@ -50,8 +51,17 @@ act, phi = r45.state.activation, r45.flexion_rad
 kw = {"data": knee.create_data()} if new else {}
 knee.evaluate(r45.z, phi, act, **kw)
 out = {"evaluate_ms": 1e3 * med(lambda: knee.evaluate(r45.z, phi, act, **kw), 400)}
-solve_isometric(knee, task, phi, r44.z, activation=act, **kw)
-out["warm_solve_ms"] = 1e3 * med(lambda: solve_isometric(knee, task, phi, r44.z, activation=act, **kw), 150)
+# the warm solve starts every time from the inner solvers' state at the 44 deg solution (a snapshot
+# restored before each solve, outside the timing): what a sweep's next angle starts from
+knee.evaluate(r44.z, r44.flexion_rad, r44.state.activation, **kw)
+snap = kw["data"].snapshot() if new else knee.warm_state()
+restore = (lambda: kw["data"].restore(snap)) if new else (lambda: knee.set_warm_state(snap))
+ts = []
+for _ in range(150):
+    restore()
+    t = time.perf_counter(); solve_isometric(knee, task, phi, r44.z, activation=act, **kw); ts.append(time.perf_counter() - t)
+out["warm_solve_ms"] = 1e3 * statistics.median(ts)
+restore()
 res = solve_isometric(knee, task, phi, r44.z, activation=act, **kw)
 out["torque_Nm"] = res.torque_Nm
 angles = np.arange(0.0, 91.0, 1.0)
@@ -59,11 +69,16 @@ out["sweep_extension_s"] = med(lambda: isometric_sweep(knee, task, angles), 3)
 out["sweep_flexion_s"] = med(lambda: isometric_sweep(knee, IsometricTask("flexion"), angles), 3)
 pk = PassiveKnee(load_parameters())
 load = TibialLoad(compression_N=20.0)
-p29 = solve_equilibrium(pk, np.radians(29.0), load)
 pkw = {"data": pk.create_data()} if new else {}
-solve_equilibrium(pk, np.radians(30.0), load, p29.q[[0, 1, 2, 4, 5]], **pkw)
-out["passive_warm_solve_ms"] = 1e3 * med(lambda: solve_equilibrium(pk, np.radians(30.0), load, p29.q[[0, 1, 2, 4, 5]],
-                                                                   **pkw), 150)
+p29 = solve_equilibrium(pk, np.radians(29.0), load, **pkw)
+psnap = pkw["data"].snapshot() if new else None
+ts = []
+for _ in range(150):
+    if new:
+        pkw["data"].restore(psnap)
+    t = time.perf_counter(); solve_equilibrium(pk, np.radians(30.0), load, p29.q[[0, 1, 2, 4, 5]], **pkw)
+    ts.append(time.perf_counter() - t)
+out["passive_warm_solve_ms"] = 1e3 * statistics.median(ts)
 out["passive_path_s"] = med(lambda: passive_path(pk, angles), 3)
 print("RESULT " + json.dumps(out))
 """
