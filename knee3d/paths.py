@@ -578,6 +578,9 @@ class PathSet:
         """New buffers for the kernels (constants copied in, no warm start)."""
         return PathWorkspace(self._constants, self._nw, self.ellipsoid_chords + 1)
 
+    def reset(self) -> None:
+        """Nothing to forget: the warm starts live in the workspaces (kept for old callers)."""
+
     def _points(self, pts):
         return _carve_points(pts, self._n_points, self._nw, self.ellipsoid_chords + 1)
 
