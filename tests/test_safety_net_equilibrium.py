@@ -103,6 +103,13 @@ def _ids(keys):
 # ------------------------------------------------------------------------------------------------
 # Jacobians against central differences
 
+def _data(knee):
+    """One scratch/warm-start object for a run of evaluations where the knee has one (the model/data
+    split of issue 11: without it every call would build a fresh one and cold-start each inner solver,
+    ~100x slower); nothing before the split, where the knee kept its own warm starts."""
+    return {"data": knee.create_data()} if hasattr(knee, "create_data") else {}
+
+
 def _fd_error(fun, z, J, h):
     """max over rows of |J - FD| / max |FD row| (central differences, step h)."""
     cols = []
@@ -131,8 +138,9 @@ def _lifted(iso_knee, r, which):
     z[5:8] -= 1e-3 * d / np.linalg.norm(d)
     if which != "both":  # the kept facet back on the groove (its gap moved at second order): gap -> 0
         keep = 1 - i
+        kw = _data(iso_knee)
         for _ in range(4):
-            pf = iso_knee.evaluate(z, r.flexion_rad, r.state.activation, derivatives=False, details=True)[2]
+            pf = iso_knee.evaluate(z, r.flexion_rad, r.state.activation, derivatives=False, details=True, **kw)[2]
             gap = pf.patellofemoral.gap[keep]
             z[5:8] += gap * pf.patellofemoral.normals[keep]  # the gap falls by n . (patella's displacement)
         assert abs(gap) < 1e-12
@@ -145,12 +153,13 @@ def test_isometric_jacobian_matches_central_differences(iso_knee, iso_results, k
     r = iso_results[key]
     phi, act = r.flexion_rad, r.state.activation
     z = r.z if lift is None else _lifted(iso_knee, r, lift)
-    _, J, st = iso_knee.evaluate(z, phi, act, details=True)
+    kw = _data(iso_knee)
+    _, J, st = iso_knee.evaluate(z, phi, act, details=True, **kw)
     if lift is not None:  # the lifted facets are open (the lift-off branch of the complementarity rows)
         gaps = st.patellofemoral.gap
         opened = [0, 1] if lift == "both" else [("medial", "lateral").index(lift)]
         assert np.all(gaps[opened] > 2e-4), gaps
-    fun = lambda y: iso_knee.evaluate(y, phi, act, derivatives=False)[0]  # noqa: E731
+    fun = lambda y: iso_knee.evaluate(y, phi, act, derivatives=False, **kw)[0]  # noqa: E731
     for h in (1e-6, 1e-7):
         err = _fd_error(fun, z, J, h)
         assert err <= 1e-6, (key, lift, h, err)
@@ -160,8 +169,9 @@ def test_isometric_jacobian_matches_central_differences(iso_knee, iso_results, k
 def test_passive_jacobian_matches_central_differences(passive_knee, passive_results, key):
     r, gravity = passive_results[key]
     x, phi = r.q[FREE], r.flexion_rad
-    _, J, _ = passive_knee.residual(x, phi, r.load, gravity)
-    fun = lambda y: passive_knee.residual(y, phi, r.load, gravity, derivatives=False)[0]  # noqa: E731
+    kw = _data(passive_knee)
+    _, J, _ = passive_knee.residual(x, phi, r.load, gravity, **kw)
+    fun = lambda y: passive_knee.residual(y, phi, r.load, gravity, derivatives=False, **kw)[0]  # noqa: E731
     for h, tol in ((1e-6, 1e-6), (1e-7, 1e-8), (1e-8, 1e-8)):
         err = _fd_error(fun, x, J, h)
         assert err <= tol, (key, h, err)

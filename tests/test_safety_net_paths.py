@@ -53,15 +53,22 @@ def muscle_poses():
     return out
 
 
+def _workspace(paths):
+    """One set of wrap buffers and warm starts for a run of evaluations where the path set has them (the
+    model/data split of issue 11; without one each call solves its wraps cold); nothing before it."""
+    return {"workspace": paths.workspace()} if hasattr(paths, "workspace") else {}
+
+
 def _fd(paths, kin, q, h, columns):
     """Central differences of L and dL/dq over the given q columns."""
     n = len(paths.names)
+    kw = _workspace(paths)
     dL = np.zeros((n, 12))
     d2L = np.zeros((n, 12, 12))
     for j in columns:
         e = np.zeros(12)
         e[j] = h
-        ep, em = paths.evaluate(kin.compute(q + e)), paths.evaluate(kin.compute(q - e))
+        ep, em = paths.evaluate(kin.compute(q + e), **kw), paths.evaluate(kin.compute(q - e), **kw)
         dL[:, j] = (ep.length - em.length) / (2 * h)
         d2L[:, :, j] = (ep.jacobian - em.jacobian) / (2 * h)
     return dL, d2L
