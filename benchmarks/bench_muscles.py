@@ -14,10 +14,14 @@ of one ``evaluate`` with and without second derivatives, in three regimes:
 * ``cold``: a fresh PathSet each call (no warm start: damped solver from the great-circle start);
 and the number of ellipsoid problems solved per evaluation; for the muscles also the isometric
 Hill solve of the 13 muscles at those path lengths (full activation and passive).
-``--baseline``: the same figures (warm and sweep) for a copy of an older ``knee3d/paths.py``
-(e.g. ``git show HEAD:knee3d/paths.py > /tmp/paths_old.py``), built from the same paths and timed
-call by call alternately with the current module, so that both see the same machine load; the
-two are also compared (max |L_new - L_old|, relative max |dL/dq| and |d2L/dq2| differences).
+Each PathSet evaluates with one workspace (``PathSet.workspace()``: its warm starts), as in the
+solvers. ``--baseline``: the same figures (warm at the same state object, first order, warm with a
+new state object each call, so that nothing cached on the state (its body stack) is reused, and
+sweep, new state objects) for a copy of an older ``knee3d/paths.py`` (e.g. ``git show
+HEAD:knee3d/paths.py > /tmp/paths_old.py``), built from the same paths and timed call by call
+alternately with the current module, so that both see the same machine load; the two are also
+compared (max |L_new - L_old|, relative max |dL/dq| and |d2L/dq2| differences). ``--repeat``:
+calls per median (default 300).
 The kinematics (``KneeKinematics.compute``) are evaluated outside the timed region. BLAS/LAPACK
 run single-threaded (``OPENBLAS_NUM_THREADS=1`` unless set).
 """
@@ -40,7 +44,7 @@ import numpy as np  # noqa: E402
 
 from knee3d import load_parameters  # noqa: E402
 from knee3d.errors import WrapError  # noqa: E402
-from knee3d.kinematics import KneeKinematics  # noqa: E402
+from knee3d.kinematics import KinematicState, KneeKinematics  # noqa: E402
 from knee3d.ligaments import LigamentSet  # noqa: E402
 from knee3d.muscle_parameters import load_muscle_set  # noqa: E402
 from knee3d.muscles import HillModel, MusclePaths, MuscleSolveError, lenhart_pose_to_q  # noqa: E402
@@ -48,6 +52,11 @@ from knee3d.path_parameters import PathPoint, WrapAssignment  # noqa: E402
 from knee3d.paths import PathSet, _segment_hits_ellipsoid  # noqa: E402
 
 BODY = {0: "femur", 1: "tibia", 2: "patella"}
+
+
+def fresh(state):
+    """The same configuration as a new KinematicState (nothing cached on it, e.g. its body stack)."""
+    return KinematicState(state.q, state.tibia, state.patella)
 
 
 def median_time(fn, repeat):
@@ -99,8 +108,9 @@ def load_baseline(path):
 
 def ellipsoid_problems(ps, state):
     """Ellipsoid segments crossed (solved) at ``state``."""
-    ps.evaluate(state)
-    return sum(bool(_segment_hits_ellipsoid(ps._u[j, 0], ps._u[j, 1], ps._wdims[j])) for j in ps._ell_wraps)
+    ws = ps.workspace()
+    ps.evaluate(state, workspace=ws)
+    return sum(bool(_segment_hits_ellipsoid(ws.u[j, 0], ws.u[j, 1], ps._wdims[j])) for j in ps._ell_wraps)
 
 
 def bench_paths(label, make, kin, rep, baseline, hill=None):
@@ -108,13 +118,15 @@ def bench_paths(label, make, kin, rep, baseline, hill=None):
     for deg in (10.0, 45.0, 90.0):
         st = kin.compute(lenhart_pose_to_q(math.radians(deg), math.radians(30.0)))
         paths = make()
+        ws = paths.workspace()  # the warm starts (one per KneeData in the solvers)
         n_ell = ellipsoid_problems(paths, st)
-        t2 = median_time(lambda: paths.evaluate(st, second_order=True), rep)
-        t1 = median_time(lambda: paths.evaluate(st, second_order=False), rep)
+        paths.evaluate(st, workspace=ws)
+        t2 = median_time(lambda: paths.evaluate(st, second_order=True, workspace=ws), rep)
+        t1 = median_time(lambda: paths.evaluate(st, second_order=False, workspace=ws), rep)
         offsets = [min(i % 20, 20 - i % 20) * 0.5 for i in range(rep)]
         sweep = [kin.compute(lenhart_pose_to_q(math.radians(deg + o), math.radians(30.0))) for o in offsets]
         it = iter(sweep)
-        ts = median_time(lambda: paths.evaluate(next(it), second_order=True), rep)
+        ts = median_time(lambda: paths.evaluate(next(it), second_order=True, workspace=ws), rep)
         try:
             tc = median_time(lambda: make().evaluate(st, second_order=True), max(5, rep // 10))
             cold = f"{tc * 1e3:7.3f} ms"
@@ -123,7 +135,7 @@ def bench_paths(label, make, kin, rep, baseline, hill=None):
         line = (f"  knee {deg:5.1f} deg ({n_ell} ellipsoid)  warm: 2nd order {t2 * 1e3:7.3f} ms, 1st order "
                 f"{t1 * 1e3:7.3f} ms | sweep 2nd order {ts * 1e3:7.3f} ms | cold 2nd order {cold}")
         if hill is not None:
-            L = paths.evaluate(st, second_order=False).length
+            L = paths.evaluate(st, second_order=False, workspace=ws).length
             th1 = median_time(lambda: hill.solve(L, np.ones(len(L))), rep)
             th0 = median_time(lambda: hill.solve(L, np.zeros(len(L))), rep)
             line += f" | Hill solve a=1 {th1 * 1e3:6.3f} ms, a=0 {th0 * 1e3:6.3f} ms"
@@ -131,24 +143,35 @@ def bench_paths(label, make, kin, rep, baseline, hill=None):
         if baseline is not None:
             old = baseline.PathSet(*constructor_arguments(paths))
             new = make()
-            a, b = new.evaluate(st), old.evaluate(st)
-            tn, to = alternate(lambda: new.evaluate(st), lambda: old.evaluate(st), rep)
+            wn, wo = new.workspace(), old.workspace()
+            a, b = new.evaluate(st, workspace=wn), old.evaluate(st, workspace=wo)
+            tn, to = alternate(lambda: new.evaluate(st, workspace=wn), lambda: old.evaluate(st, workspace=wo), rep)
+            t1n, t1o = alternate(lambda: new.evaluate(st, False, workspace=wn),
+                                 lambda: old.evaluate(st, False, workspace=wo), rep)
+            # a new state object each call: the current module builds its body stack in the call
+            tfn, tfo = alternate(lambda: new.evaluate(fresh(st), workspace=wn),
+                                 lambda: old.evaluate(fresh(st), workspace=wo), rep)
             it_n, it_o = iter(sweep), iter(sweep)
-            sn, so = alternate(lambda: new.evaluate(next(it_n)), lambda: old.evaluate(next(it_o)), rep)
-            a, b = new.evaluate(st), old.evaluate(st)
+            sn, so = alternate(lambda: new.evaluate(fresh(next(it_n)), workspace=wn),
+                               lambda: old.evaluate(fresh(next(it_o)), workspace=wo), rep)
+            a, b = new.evaluate(st, workspace=wn), old.evaluate(st, workspace=wo)
             dJ = np.abs(a.jacobian - b.jacobian).max() / max(np.abs(b.jacobian).max(), 1e-300)
             dH = np.abs(a.hessian - b.hessian).max() / max(np.abs(b.hessian).max(), 1e-300)
-            print(f"      vs baseline: warm 2nd order {tn * 1e3:7.3f} ms vs {to * 1e3:7.3f} ms (x{to / tn:4.1f}) | "
-                  f"sweep {sn * 1e3:7.3f} ms vs {so * 1e3:7.3f} ms (x{so / sn:4.1f}) | max |dL| "
-                  f"{np.abs(a.length - b.length).max():.1e} m, |d(dL/dq)| {dJ:.1e}, |d(d2L/dq2)| {dH:.1e} rel.")
+            print(f"      vs baseline (current vs old, old/current): warm 2nd order {tn * 1e3:7.3f} vs "
+                  f"{to * 1e3:7.3f} ms (x{to / tn:4.2f}), 1st order {t1n * 1e3:7.3f} vs {t1o * 1e3:7.3f} ms "
+                  f"(x{t1o / t1n:4.2f}), new state each call {tfn * 1e3:7.3f} vs {tfo * 1e3:7.3f} ms "
+                  f"(x{tfo / tfn:4.2f}) | sweep {sn * 1e3:7.3f} vs {so * 1e3:7.3f} ms (x{so / sn:4.2f}) | "
+                  f"max |dL| {np.abs(a.length - b.length).max():.1e} m, |d(dL/dq)| {dJ:.1e}, "
+                  f"|d(d2L/dq2)| {dH:.1e} rel.")
 
 
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--baseline", help="an older knee3d/paths.py to time beside the current one")
+    ap.add_argument("--repeat", type=int, help="calls per median (default 300; --quick: 20)")
     args = ap.parse_args()
-    rep = 20 if args.quick else 200
+    rep = args.repeat or (20 if args.quick else 300)
     baseline = load_baseline(args.baseline) if args.baseline else None
     params = load_parameters()
     ms = load_muscle_set()

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import threading
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numba
 import numpy as np
@@ -45,6 +46,9 @@ COORDINATE_NAMES = (
 FLEXION = 3  # index of the tibial flexion coordinate
 
 BODIES = ("femur", "tibia", "patella")
+# the q columns [lo, hi) that move each body (the femur is fixed: none), as in KneeKinematics.body_columns
+BODY_COLUMNS = {"femur": (0, 0), "tibia": (TIBIA.start, TIBIA.stop), "patella": (PATELLA.start, PATELLA.stop)}
+_BODY_COLUMN_TABLE = np.array([BODY_COLUMNS[name] for name in BODIES], np.int64)
 
 
 def _clinical_joint() -> pin.JointModelComposite:
@@ -83,6 +87,67 @@ class KinematicState:
         if name == "femur":
             return None
         return getattr(self, name)
+
+    def stacked(self) -> "BodyStack":
+        """Every body as stacked arrays (:func:`body_stack`), built on the first call and kept: the
+        compiled kernels of every element evaluated at this state share one copy (a state is not
+        modified after it is computed)."""
+        stack = self.__dict__.get("_stack")
+        if stack is None:
+            stack = self.__dict__["_stack"] = body_stack(self)
+        return stack
+
+
+class BodyStack(NamedTuple):
+    """The bodies of a :class:`KinematicState` as stacked arrays, row b = body ``BODIES[b]`` (0: the
+    fixed femur, as identity rotation and zero translation and Jacobians; 1: tibia; 2: patella),
+    for compiled kernels that index a body by number instead of taking each body's arrays."""
+
+    rotation: np.ndarray  # (nb, 3, 3) body -> F
+    translation: np.ndarray  # (nb, 3)
+    jacobian: np.ndarray  # (nb, 6, nq) WORLD convention [v_O; omega]
+    jacobian_derivative: np.ndarray  # (nb, 6, nq, nq), [b, :, k, j] = dJ_k/dq_j; zero rows where none
+    columns: np.ndarray  # (nb, 2) int64: the q columns [lo, hi) that move the body (lo = hi: fixed)
+    has_derivative: tuple  # (nb,) bool: jacobian_derivative computed (fixed bodies: True, it is 0)
+
+
+def body_stack(state: KinematicState) -> BodyStack:
+    """:class:`BodyStack` of ``state`` (new arrays: :meth:`KinematicState.stacked` keeps one per state)."""
+    tib, pat = state.tibia, state.patella
+    nq = tib.jacobian.shape[1]
+    dJt, dJp = tib.jacobian_derivative, pat.jacobian_derivative
+    R, t = np.empty((3, 3, 3)), np.empty((3, 3))
+    J, dJ = np.empty((3, 6, nq)), np.empty((3, 6, nq, nq))
+    _stack_into(R, t, J, dJ, tib.rotation, tib.translation, tib.jacobian, _NO_DJ if dJt is None else dJt,
+                dJt is not None, pat.rotation, pat.translation, pat.jacobian, _NO_DJ if dJp is None else dJp,
+                dJp is not None)
+    return BodyStack(R, t, J, dJ, _BODY_COLUMN_TABLE, (True, dJt is not None, dJp is not None))
+
+
+@_jit
+def _stack_into(R, t, J, dJ, Rt, tt, Jt, dJt, has_t, Rp, tp, Jp, dJp, has_p):
+    """Rows 0 (the fixed femur: identity, zeros), 1 (tibia) and 2 (patella) of a BodyStack; a body
+    without a Jacobian derivative (``has_*`` False) gets a zero row."""
+    for a in range(3):
+        t[0, a] = 0.0
+        for c in range(3):
+            R[0, a, c] = 1.0 if a == c else 0.0
+    J[0] = 0.0
+    dJ[0] = 0.0
+    R[1] = Rt
+    t[1] = tt
+    J[1] = Jt
+    R[2] = Rp
+    t[2] = tp
+    J[2] = Jp
+    if has_t:
+        dJ[1] = dJt
+    else:
+        dJ[1] = 0.0
+    if has_p:
+        dJ[2] = dJp
+    else:
+        dJ[2] = 0.0
 
 
 class KneeKinematics:

@@ -1,11 +1,15 @@
 """Geometric paths (muscles, ligaments): lengths and their exact first and second q-derivatives.
 
-A path is a chain of fixed points on the femur (F), tibia (T) or patella (P); a segment may wrap
-over a cylinder or an ellipsoid fixed to a body. For every path the length L(q), its gradient dL/dq
-(a moment arm about q_k is r_k = -dL/dq_k, "tendon excursion") and its Hessian d2L/dq2 are computed
-analytically; nothing here uses finite differences. A force element on a path with tension T(L)
-applies the generalized force -T dL/dq, with derivative -(dT/dL) dL dL^T - T d2L (the path times
-a law, as in sympy.physics.biomechanics and biorbd).
+A path is a chain of points fixed to bodies (``BODY_INDEX``: the femur F, tibia T or patella P); a
+segment may wrap over a cylinder or an ellipsoid fixed to a body. For every path the length L(q),
+its gradient dL/dq (a moment arm about q_k is r_k = -dL/dq_k, "tendon excursion") and its Hessian
+d2L/dq2 are computed analytically; nothing here uses finite differences. A force element on a path
+with tension T(L) applies the generalized force -T dL/dq, with derivative -(dT/dL) dL dL^T - T d2L
+(the path times a law, as in sympy.physics.biomechanics and biorbd). The kernels take the bodies
+stacked (:class:`~knee3d.kinematics.BodyStack`: rotations, translations, Jacobians and their
+derivatives, row b = body b, the fixed femur as identity and zeros, and the q columns that move
+each body) and index them by each point's and wrap's body number: they name no body, and the
+number of coordinates comes from the arrays' shapes.
 
 * straight segment: l = |x_b - x_a|, dl = e.(dx_b - dx_a), e the unit vector;
 * cylinder (axis z, radius R): the shortest path is tangent line + geodesic helix + tangent line.
@@ -40,7 +44,7 @@ from .banded import (_band_back_cols, _band_cholesky, _band_forward_cols,  # noq
                      _extreme_eigenvalues, _hessian_factor, _hessian_solve, _sherman_morrison_cols,
                      _structured_extreme_eigenvalues)
 from .errors import Knee3dError
-from .kinematics import NQ, KinematicState
+from .kinematics import BODIES, NQ, KinematicState
 from .path_segments import (WRAP_CYLINDER, WRAP_ELLIPSOID, WRAP_ELLIPSOID_RESTART,  # noqa: F401  (re-exported)
                             WRAP_STRAIGHT, _straight, _straight_kernel)
 from .wrap_cylinder import _QUADRANTS, _cylinder_kernel, cylinder_wrap  # noqa: F401  (re-exported)
@@ -54,7 +58,7 @@ from .wrap_ellipsoid import (PENALTY, SIDE_PENALTY, _ELLIPSOID_SIDES,  # noqa: F
 # semantics (inf/nan, as numpy) instead of Python's ZeroDivisionError
 _jit = numba.njit(cache=True, error_model="numpy", nogil=True)
 
-BODY_INDEX = {"femur": 0, "tibia": 1, "patella": 2}
+BODY_INDEX = {name: b for b, name in enumerate(BODIES)}  # a point's body: its row of the BodyStack
 
 
 def rotation_xyz(angles) -> np.ndarray:
@@ -79,62 +83,83 @@ def _cross3(a, b):
 # point kinematics (compiled)
 
 @_jit
-def _path_points_into(local, body, Rt, tt, Jt, dJt, Rp, tp, Jp, dJp, second_order, x, dx, d2x):
+def _span(cols, b0, b1, b2):
+    """The q columns [lo, hi) that bodies b0, b1 and b2 move with: the smallest range holding each
+    body's ``cols[b]`` (empty for a fixed body); a segment's derivatives vanish outside it."""
+    lo, hi = cols[b0, 0], cols[b0, 1]
+    l1, h1 = cols[b1, 0], cols[b1, 1]
+    if l1 < h1:
+        if lo < hi:
+            lo, hi = min(lo, l1), max(hi, h1)
+        else:
+            lo, hi = l1, h1
+    l2, h2 = cols[b2, 0], cols[b2, 1]
+    if l2 < h2:
+        if lo < hi:
+            lo, hi = min(lo, l2), max(hi, h2)
+        else:
+            lo, hi = l2, h2
+    return lo, hi
+
+
+@_jit
+def _path_points_into(local, body, R, t, J, dJ, cols, second_order, x, dx, d2x):
     """World positions x (m,3), dx/dq (m,3,n) and d2x/dq2 (m,3,n,n) of body-fixed points.
 
-    x = R p + t, dx_k = v_k + omega_k x x, d2x/dq_k dq_j = dv_k/dq_j + domega_k/dq_j x x +
-    omega_k x dx/dq_j (dJ[:, k, j] = dJ_k/dq_j); femur points (body 0) do not move. Only the
-    columns of the point's own chain are written: dx and d2x must hold zeros elsewhere (the
-    PathSet's scratch is zeroed once, and the written pattern depends on the bodies only).
+    Point i is fixed to body b = body[i] of the stacked bodies (R (nb,3,3), t (nb,3), J (nb,6,n),
+    dJ (nb,6,n,n): :class:`~knee3d.kinematics.BodyStack`): x = R_b p + t_b, dx_k = v_k + omega_k x x,
+    d2x/dq_k dq_j = dv_k/dq_j + domega_k/dq_j x x + omega_k x dx/dq_j (dJ[b, :, k, j] = dJ_k/dq_j).
+    Only the columns ``cols[b]`` of the body's chain are written (none for a fixed body): dx and
+    d2x must hold zeros elsewhere (the PathSet's scratch is zeroed once, and the written pattern
+    depends on the bodies only).
     """
     m = local.shape[0]
     for i in range(m):
         b = body[i]
         p = local[i]
-        if b == 0:
-            x[i, 0], x[i, 1], x[i, 2] = p[0], p[1], p[2]
-            continue
-        R, t, J, dJ = (Rt, tt, Jt, dJt) if b == 1 else (Rp, tp, Jp, dJp)
-        c0 = 0 if b == 1 else 6  # the chain's columns (tibia 0-5, patella 6-11)
         for a in range(3):
-            x[i, a] = (p[0] * R[a, 0] + p[1] * R[a, 1] + p[2] * R[a, 2]) + t[a]
+            x[i, a] = (p[0] * R[b, a, 0] + p[1] * R[b, a, 1] + p[2] * R[b, a, 2]) + t[b, a]
+        c0, c1 = cols[b, 0], cols[b, 1]
         xi = (x[i, 0], x[i, 1], x[i, 2])
-        for k in range(c0, c0 + 6):
-            w = (J[3, k], J[4, k], J[5, k])
+        for k in range(c0, c1):
+            w = (J[b, 3, k], J[b, 4, k], J[b, 5, k])
             c = _cross3(w, xi)
             for a in range(3):
-                dx[i, a, k] = J[a, k] + c[a]
+                dx[i, a, k] = J[b, a, k] + c[a]
         if second_order:
-            for k in range(c0, c0 + 6):
-                w = (J[3, k], J[4, k], J[5, k])
-                for j in range(c0, c0 + 6):
-                    dw = (dJ[3, k, j], dJ[4, k, j], dJ[5, k, j])
-                    c1 = _cross3(dw, xi)
-                    c2 = _cross3(w, (dx[i, 0, j], dx[i, 1, j], dx[i, 2, j]))
+            for k in range(c0, c1):
+                w = (J[b, 3, k], J[b, 4, k], J[b, 5, k])
+                for j in range(c0, c1):
+                    dw = (dJ[b, 3, k, j], dJ[b, 4, k, j], dJ[b, 5, k, j])
+                    cw = _cross3(dw, xi)
+                    cd = _cross3(w, (dx[i, 0, j], dx[i, 1, j], dx[i, 2, j]))
                     for a in range(3):
-                        d2x[i, a, k, j] = (dJ[a, k, j] + c1[a]) + c2[a]
+                        d2x[i, a, k, j] = (dJ[b, a, k, j] + cw[a]) + cd[a]
 
 
-# columns of the PathSet's integer tables: straight segments (a, b, path, lo, hi) and wraps
-_SG_A, _SG_B, _SG_PATH, _SG_LO, _SG_HI = range(5)
-_WI_A, _WI_B, _WI_BODY, _WI_LO, _WI_HI, _WI_PATH, _WI_KIND, _WI_QAXIS = range(8)
+# columns of the PathSet's integer tables: straight segments (a, b, path) and wraps (end points,
+# wrap body, path, kind 0 cylinder / 1 ellipsoid, cylinder quadrant axis); the q columns a segment
+# depends on come from its bodies' columns in the BodyStack (_span)
+_SG_A, _SG_B, _SG_PATH = range(3)
+_WI_A, _WI_B, _WI_BODY, _WI_PATH, _WI_KIND, _WI_QAXIS = range(6)
 # ... and of its float table of the wraps: cylinder radius, quadrant sign and length (<= 0:
 # unbounded), ellipsoid dimensions (3) and quadrant code (_side_code)
 _WF_RADIUS, _WF_QSIGN, _WF_LENGTH, _WF_DIMS, _WF_SIDE = 0, 1, 2, 3, 6
 
 
 @_jit
-def _straight_segments(x, dx, d2x, seg, L, dL, d2L, second_order):
+def _straight_segments(x, dx, d2x, seg, body, cols, L, dL, d2L, second_order):
     """Add the straight segments a->b: l = |x_b - x_a|, dl = e . D (D = dx_b - dx_a),
     d2l = (D - e dl)^T D / l + e . (d2x_b - d2x_a), to the paths' L, dL, d2L; columns outside
-    [lo, hi) (the chains the two points move with) are structurally zero and skipped."""
+    [lo, hi) (:func:`_span`: the chains the two points' bodies move with) are structurally zero
+    and skipped."""
     n = dx.shape[2]
     D = np.empty((3, n))
     PD = np.empty((3, n))
     dls = np.empty(n)
     for s in range(seg.shape[0]):
         a, b, mu = seg[s, _SG_A], seg[s, _SG_B], seg[s, _SG_PATH]
-        c0, c1 = seg[s, _SG_LO], seg[s, _SG_HI]
+        c0, c1 = _span(cols, body[a], body[b], body[b])
         d0, d1, d2 = x[b, 0] - x[a, 0], x[b, 1] - x[a, 1], x[b, 2] - x[a, 2]
         ls = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
         e = (d0 / ls, d1 / ls, d2 / ls)
@@ -158,82 +183,87 @@ def _straight_segments(x, dx, d2x, seg, L, dL, d2L, second_order):
 
 
 @_jit
-def _wrap_coordinates_into(x, dx, d2x, wint, R0, c0, Rt, tt, Jt, dJt, Rp, tp, Jp, dJp, second_order, u, U, d2U):
+def _wrap_coordinates_into(x, dx, d2x, wint, R0, c0, body, R, t, J, dJ, cols, second_order, u, U, d2U):
     """Coordinates u = R0^T (R_W^T (x - t_W) - c0) of the wrap segments' end points in their wrap
-    frames (fixed to body W; femur = world), and du/dq, d2u/dq2: with P_k = v_k + omega_k x x (the
-    velocity of W's point at x), du_k = R0^T R_W^T (dx_k - P_k) and d2u_kj = R0^T R_W^T
-    (-omega_j x (dx_k - P_k) + d2x_kj - dv_k/dq_j - domega_k/dq_j x x - omega_k x dx_j).
-    Writes u (nw,2,3), U (nw,2,3,n), d2U (nw,2,3,n,n); columns outside the wrap's [lo, hi) (the
-    chains its end points and W move with) are structurally zero, skipped, and must hold zeros."""
+    frames (fixed to body W = wint[w, _WI_BODY] of the stacked bodies R, t, J, dJ), and du/dq,
+    d2u/dq2: with P_k = v_k + omega_k x x (the velocity of W's point at x), du_k = R0^T R_W^T
+    (dx_k - P_k) and d2u_kj = R0^T R_W^T (-omega_j x (dx_k - P_k) + d2x_kj - dv_k/dq_j -
+    domega_k/dq_j x x - omega_k x dx_j); on a fixed body (no columns) P_k = 0.
+    Writes u (nw,2,3), U (nw,2,3,n), d2U (nw,2,3,n,n); columns outside the wrap's [lo, hi)
+    (:func:`_span`: the chains its end points and W move with) are structurally zero, skipped, and
+    must hold zeros."""
     nw = wint.shape[0]
     n = dx.shape[2]
     M = np.empty((3, 3))
     A = np.empty((3, n))
-    inner = np.empty((3, n, n))
     for w in range(nw):
         Rw = R0[w]
         wb = wint[w, _WI_BODY]
-        k0, k1 = wint[w, _WI_LO], wint[w, _WI_HI]
+        ia, ib = wint[w, _WI_A], wint[w, _WI_B]
+        k0, k1 = _span(cols, body[ia], body[ib], wb)
+        for a in range(3):
+            for b in range(3):
+                M[a, b] = R[wb, a, 0] * Rw[0, b] + R[wb, a, 1] * Rw[1, b] + R[wb, a, 2] * Rw[2, b]
+        fixed = cols[wb, 0] >= cols[wb, 1]
         for e in range(2):
-            i = wint[w, _WI_A] if e == 0 else wint[w, _WI_B]
+            i = ia if e == 0 else ib
             xi = (x[i, 0], x[i, 1], x[i, 2])
-            if wb == 0:
+            if fixed:  # W does not move: u = R0^T (R_W^T (x - t_W) - c0), U = M^T dx, d2U = M^T d2x
+                y = (xi[0] - t[wb, 0], xi[1] - t[wb, 1], xi[2] - t[wb, 2])
+                y = (R[wb, 0, 0] * y[0] + R[wb, 1, 0] * y[1] + R[wb, 2, 0] * y[2],
+                     R[wb, 0, 1] * y[0] + R[wb, 1, 1] * y[1] + R[wb, 2, 1] * y[2],
+                     R[wb, 0, 2] * y[0] + R[wb, 1, 2] * y[1] + R[wb, 2, 2] * y[2])
                 for b in range(3):
-                    u[w, e, b] = ((xi[0] - c0[w, 0]) * Rw[0, b] + (xi[1] - c0[w, 1]) * Rw[1, b]
-                                  + (xi[2] - c0[w, 2]) * Rw[2, b])
+                    u[w, e, b] = ((y[0] - c0[w, 0]) * Rw[0, b] + (y[1] - c0[w, 1]) * Rw[1, b]
+                                  + (y[2] - c0[w, 2]) * Rw[2, b])
                 for b in range(3):
                     for k in range(k0, k1):
-                        U[w, e, b, k] = Rw[0, b] * dx[i, 0, k] + Rw[1, b] * dx[i, 1, k] + Rw[2, b] * dx[i, 2, k]
+                        U[w, e, b, k] = M[0, b] * dx[i, 0, k] + M[1, b] * dx[i, 1, k] + M[2, b] * dx[i, 2, k]
                 if second_order:
                     for b in range(3):
                         for k in range(k0, k1):
                             for j in range(k0, k1):
-                                d2U[w, e, b, k, j] = (Rw[0, b] * d2x[i, 0, k, j] + Rw[1, b] * d2x[i, 1, k, j]
-                                                      + Rw[2, b] * d2x[i, 2, k, j])
+                                d2U[w, e, b, k, j] = (M[0, b] * d2x[i, 0, k, j] + M[1, b] * d2x[i, 1, k, j]
+                                                      + M[2, b] * d2x[i, 2, k, j])
                 continue
-            RW, tW, J, dJ = (Rt, tt, Jt, dJt) if wb == 1 else (Rp, tp, Jp, dJp)
-            for a in range(3):
-                for b in range(3):
-                    M[a, b] = RW[a, 0] * Rw[0, b] + RW[a, 1] * Rw[1, b] + RW[a, 2] * Rw[2, b]
             for b in range(3):
-                u[w, e, b] = (((xi[0] - tW[0]) * M[0, b] + (xi[1] - tW[1]) * M[1, b] + (xi[2] - tW[2]) * M[2, b])
+                u[w, e, b] = (((xi[0] - t[wb, 0]) * M[0, b] + (xi[1] - t[wb, 1]) * M[1, b]
+                               + (xi[2] - t[wb, 2]) * M[2, b])
                               - (c0[w, 0] * Rw[0, b] + c0[w, 1] * Rw[1, b] + c0[w, 2] * Rw[2, b]))
             for k in range(k0, k1):
-                c = _cross3((J[3, k], J[4, k], J[5, k]), xi)
+                c = _cross3((J[wb, 3, k], J[wb, 4, k], J[wb, 5, k]), xi)
                 for a in range(3):
-                    A[a, k] = dx[i, a, k] - (J[a, k] + c[a])
+                    A[a, k] = dx[i, a, k] - (J[wb, a, k] + c[a])
             for b in range(3):
                 for k in range(k0, k1):
                     U[w, e, b, k] = M[0, b] * A[0, k] + M[1, b] * A[1, k] + M[2, b] * A[2, k]
             if second_order:
                 for k in range(k0, k1):
-                    wk = (J[3, k], J[4, k], J[5, k])
+                    wk = (J[wb, 3, k], J[wb, 4, k], J[wb, 5, k])
                     for j in range(k0, k1):
-                        wj = (J[3, j], J[4, j], J[5, j])
+                        wj = (J[wb, 3, j], J[wb, 4, j], J[wb, 5, j])
                         c1 = _cross3(wj, (A[0, k], A[1, k], A[2, k]))
-                        c2 = _cross3((dJ[3, k, j], dJ[4, k, j], dJ[5, k, j]), xi)
+                        c2 = _cross3((dJ[wb, 3, k, j], dJ[wb, 4, k, j], dJ[wb, 5, k, j]), xi)
                         c3 = _cross3(wk, (dx[i, 0, j], dx[i, 1, j], dx[i, 2, j]))
-                        for a in range(3):
-                            inner[a, k, j] = ((((-c1[a]) + d2x[i, a, k, j]) - dJ[a, k, j]) - c2[a]) - c3[a]
-                for b in range(3):
-                    for k in range(k0, k1):
-                        for j in range(k0, k1):
-                            d2U[w, e, b, k, j] = (M[0, b] * inner[0, k, j] + M[1, b] * inner[1, k, j]
-                                                  + M[2, b] * inner[2, k, j])
+                        q0 = ((((-c1[0]) + d2x[i, 0, k, j]) - dJ[wb, 0, k, j]) - c2[0]) - c3[0]
+                        q1 = ((((-c1[1]) + d2x[i, 1, k, j]) - dJ[wb, 1, k, j]) - c2[1]) - c3[1]
+                        q2 = ((((-c1[2]) + d2x[i, 2, k, j]) - dJ[wb, 2, k, j]) - c2[2]) - c3[2]
+                        for b in range(3):
+                            d2U[w, e, b, k, j] = M[0, b] * q0 + M[1, b] * q1 + M[2, b] * q2
 
 
 @_jit
-def _finish_wraps(L, dL, d2L, wint, lw, gw, hw, U, d2U, state, active, second_order):
+def _finish_wraps(L, dL, d2L, wint, body, cols, lw, gw, hw, U, d2U, state, active, second_order):
     """Add the wrapped segments: l, dl = g . U, d2l = U^T h U + g . d2U (U = du/dq of the 6 end
-    coordinates; only the columns [lo, hi) of each wrap are non-zero); flag the paths with a wrap
-    in contact (``active``)."""
+    coordinates; only the columns [lo, hi) of each wrap are non-zero: :func:`_span` of its end
+    points' and wrap's bodies); flag the paths with a wrap in contact (``active``)."""
     nw = wint.shape[0]
     n = U.shape[3]
     Uf = np.empty((6, n))
     HU = np.empty((6, n))
     for w in range(nw):
         mu = wint[w, _WI_PATH]
-        k0, k1 = wint[w, _WI_LO], wint[w, _WI_HI]
+        k0, k1 = _span(cols, body[wint[w, _WI_A]], body[wint[w, _WI_B]], wint[w, _WI_BODY])
         if state[w] != WRAP_STRAIGHT:
             active[mu] = True
         for e in range(2):
@@ -269,7 +299,8 @@ def _finish_wraps(L, dL, d2L, wint, lw, gw, hw, U, d2U, state, active, second_or
 def _local_wraps(u, wint, wflt, lw, gw, hw, tangents, state):
     """Cylinder wraps and straight segments of every wrap segment in its local frame; ``state``:
     WRAP_STRAIGHT, WRAP_CYLINDER (in contact), or WRAP_ELLIPSOID for the ellipsoid segments that
-    are crossed (solved next, batched)."""
+    are crossed (solved next, batched). Returns the number of those."""
+    n_ell = 0
     for j in range(u.shape[0]):
         p1, p2 = u[j, 0], u[j, 1]
         if wint[j, _WI_KIND] == 0:
@@ -278,9 +309,11 @@ def _local_wraps(u, wint, wflt, lw, gw, hw, tangents, state):
             state[j] = WRAP_CYLINDER if act else WRAP_STRAIGHT
         elif _hits_ellipsoid(p1, p2, wflt[j, _WF_DIMS:_WF_DIMS + 3]):
             state[j] = WRAP_ELLIPSOID
+            n_ell += 1
         else:
             lw[j] = _straight_kernel(p1, p2, gw[j], hw[j])
             state[j] = WRAP_STRAIGHT
+    return n_ell
 
 
 @_jit
@@ -333,7 +366,7 @@ class _PathPoints(Sequence):
 class PathEvaluation:
     """Musculotendon lengths and derivatives at one configuration.
 
-    ``length`` (n,) m; ``jacobian`` dL/dq (n, 12); ``hessian`` d2L/dq2 (n, 12, 12) or None;
+    ``length`` (n,) m; ``jacobian`` dL/dq (n, nq); ``hessian`` d2L/dq2 (n, nq, nq) or None;
     ``points`` world points per path (incl. wrap tangent/arc points) for viewers (a lazily
     built sequence of (k, 3) arrays); ``wrap_active`` per path (True if any of its wraps is in
     contact).
@@ -347,11 +380,11 @@ class PathEvaluation:
 
     @property
     def moment_arms(self) -> np.ndarray:
-        """r = -dL/dq (n, 12): positive where shortening accompanies an increase of q_k."""
+        """r = -dL/dq (n, nq): positive where shortening accompanies an increase of q_k."""
         return -self.jacobian
 
 
-_HEADER = 4  # iwork[:4] = number of points, straight segments, wraps, ellipsoid vertices (N + 1)
+_HEADER = 5  # iwork[:5] = number of points, straight segments, wraps, ellipsoid vertices (N + 1), coordinates
 
 
 @_jit
@@ -359,9 +392,10 @@ def _carve(work, iwork):
     """A PathSet's kernel arrays as views of its two buffers (one float, one int: the compiled call
     then takes two arguments instead of twenty). Float: points (m,3), wrap frames R0 (nw,3,3), c0
     (nw,3), the wraps' float table (nw,7); ellipsoid warm starts th (nw,N+1,2), p (nw,6), S
-    (nw,n,6) and their successors th, S; scratch dx, d2x, u, U, d2U, lw, gw, hw. Int: bodies (m,),
-    straight segments (ns,5), the wraps' int table (nw,8), warm chart axes (nw,; -1: none)."""
-    m, ns, nw, N1 = iwork[0], iwork[1], iwork[2], iwork[3]
+    (nw,n,6) and their successors th, S; scratch dx, d2x, u, U, d2U (nq columns), lw, gw, hw. Int:
+    bodies (m,), straight segments (ns,3), the wraps' int table (nw,6), warm chart axes (nw,; -1:
+    none)."""
+    m, ns, nw, N1, nq = iwork[0], iwork[1], iwork[2], iwork[3], iwork[4]
     n = 2 * N1
     o = 0
     local = work[o:o + m * 3].reshape((m, 3))
@@ -382,16 +416,16 @@ def _carve(work, iwork):
     o += nw * N1 * 2
     S_new = work[o:o + nw * n * 6].reshape((nw, n, 6))
     o += nw * n * 6
-    dx = work[o:o + m * 3 * NQ].reshape((m, 3, NQ))
-    o += m * 3 * NQ
-    d2x = work[o:o + m * 3 * NQ * NQ].reshape((m, 3, NQ, NQ))
-    o += m * 3 * NQ * NQ
+    dx = work[o:o + m * 3 * nq].reshape((m, 3, nq))
+    o += m * 3 * nq
+    d2x = work[o:o + m * 3 * nq * nq].reshape((m, 3, nq, nq))
+    o += m * 3 * nq * nq
     u = work[o:o + nw * 6].reshape((nw, 2, 3))
     o += nw * 6
-    U = work[o:o + nw * 6 * NQ].reshape((nw, 2, 3, NQ))
-    o += nw * 6 * NQ
-    d2U = work[o:o + nw * 6 * NQ * NQ].reshape((nw, 2, 3, NQ, NQ))
-    o += nw * 6 * NQ * NQ
+    U = work[o:o + nw * 6 * nq].reshape((nw, 2, 3, nq))
+    o += nw * 6 * nq
+    d2U = work[o:o + nw * 6 * nq * nq].reshape((nw, 2, 3, nq, nq))
+    o += nw * 6 * nq * nq
     lw = work[o:o + nw]
     o += nw
     gw = work[o:o + nw * 6].reshape((nw, 6))
@@ -400,20 +434,20 @@ def _carve(work, iwork):
     o = _HEADER
     body = iwork[o:o + m]
     o += m
-    seg = iwork[o:o + ns * 5].reshape((ns, 5))
-    o += ns * 5
-    wint = iwork[o:o + nw * 8].reshape((nw, 8))
-    o += nw * 8
+    seg = iwork[o:o + ns * 3].reshape((ns, 3))
+    o += ns * 3
+    wint = iwork[o:o + nw * 6].reshape((nw, 6))
+    o += nw * 6
     wk = iwork[o:o + nw]
     return local, wR0, wc0, wflt, wth, wp, wS, th_new, S_new, dx, d2x, u, U, d2U, lw, gw, hw, body, seg, wint, wk
 
 
-def _buffer_sizes(m, ns, nw, N1):
+def _buffer_sizes(m, ns, nw, N1, nq):
     """Lengths of the buffers :func:`_carve` reads."""
     n = 2 * N1
-    floats = (m * 3 + nw * (9 + 3 + 7 + 2 * N1 * 2 + 6 + 2 * n * 6) + m * 3 * NQ * (1 + NQ)
-              + nw * 6 * (1 + NQ + NQ * NQ) + nw * (1 + 6 + 36))
-    return floats, _HEADER + m + 5 * ns + 9 * nw
+    floats = (m * 3 + nw * (9 + 3 + 7 + 2 * N1 * 2 + 6 + 2 * n * 6) + m * 3 * nq * (1 + nq)
+              + nw * 6 * (1 + nq + nq * nq) + nw * (1 + 6 + 36))
+    return floats, _HEADER + m + 3 * ns + 7 * nw
 
 
 @_jit
@@ -425,52 +459,54 @@ def _carve_points(pts, m, nw, N1):
 
 
 @_jit
-def _evaluate_kernel(work, iwork, Rt, tt, Jt, dJt, Rp, tp, Jp, dJp, second_order, L, dL, d2L, pts, state, active):
+def _evaluate_kernel(work, iwork, R, t, J, dJ, cols, second_order, L, dL, d2L, pts, state, active):
     """One :meth:`PathSet.evaluate` in one call: points, straight segments, wrap frames, cylinders,
     the warm-started ellipsoid problems (:func:`_ell_warm_batch`) and, if all of those were solved,
-    their new warm starts and the wrapped segments' contributions. Returns the number of ellipsoid
-    problems left for :func:`_ellipsoid_restart` (then the caller finishes: :func:`_finish_wraps`)."""
+    their new warm starts and the wrapped segments' contributions. The bodies are stacked (R, t, J,
+    dJ, cols: the fields of a :class:`~knee3d.kinematics.BodyStack`, indexed by the points' and
+    wraps' body numbers). Returns the number of ellipsoid problems left for
+    :func:`_ellipsoid_restart` (then the caller finishes: :func:`_finish_wraps`)."""
     (local, wR0, wc0, wflt, wth, wp, wS, th_new, S_new, dx, d2x, u, U, d2U, lw, gw, hw, body, seg, wint,
      wk) = _carve(work, iwork)
     x, tangents, vertices = _carve_points(pts, iwork[0], iwork[2], iwork[3])
-    _path_points_into(local, body, Rt, tt, Jt, dJt, Rp, tp, Jp, dJp, second_order, x, dx, d2x)
-    _straight_segments(x, dx, d2x, seg, L, dL, d2L, second_order)
+    _path_points_into(local, body, R, t, J, dJ, cols, second_order, x, dx, d2x)
+    _straight_segments(x, dx, d2x, seg, body, cols, L, dL, d2L, second_order)
     if wint.shape[0] == 0:
         return 0
-    _wrap_coordinates_into(x, dx, d2x, wint, wR0, wc0, Rt, tt, Jt, dJt, Rp, tp, Jp, dJp, second_order, u, U, d2U)
-    _local_wraps(u, wint, wflt, lw, gw, hw, tangents, state)
+    _wrap_coordinates_into(x, dx, d2x, wint, wR0, wc0, body, R, t, J, dJ, cols, second_order, u, U, d2U)
+    if _local_wraps(u, wint, wflt, lw, gw, hw, tangents, state) == 0:  # (no ellipsoid problem)
+        _finish_wraps(L, dL, d2L, wint, body, cols, lw, gw, hw, U, d2U, state, active, second_order)
+        return 0
     nfail = _ell_warm_batch(u, wflt[:, _WF_DIMS:_WF_DIMS + 3], wflt[:, _WF_SIDE], iwork[3] - 1, wth, wp, wS, wk,
                             state, lw, gw, hw, vertices, th_new, S_new)
     if nfail == 0:
         _ell_commit(u, state, wth, wp, wS, th_new, S_new)
-        _finish_wraps(L, dL, d2L, wint, lw, gw, hw, U, d2U, state, active, second_order)
+        _finish_wraps(L, dL, d2L, wint, body, cols, lw, gw, hw, U, d2U, state, active, second_order)
     return nfail
-
-
-_NO_JACOBIAN_DERIVATIVE = np.zeros((6, NQ, NQ))  # placeholder of the first-order kernels
 
 
 class PathWorkspace:
     """The compiled kernels' two buffers of one PathSet (:func:`_carve`: constants, warm starts,
     scratch; zeros where the kernels never write: structurally zero columns of dx, d2x, U, d2U)
-    and, as attributes, their views. The warm starts of the ellipsoid wraps are ``wth``, ``wp``,
-    ``wS`` and ``wk`` (wk = -1: none); ``snapshot``/``restore`` copy them."""
+    and, as attributes, their views, for ``nq`` coordinates. The warm starts of the ellipsoid wraps
+    are ``wth``, ``wp``, ``wS`` and ``wk`` (wk = -1: none); ``snapshot``/``restore`` copy them."""
 
     VIEWS = ("local", "wR0", "wc0", "wflt", "wth", "wp", "wS", "th_new", "S_new", "dx", "d2x", "u",
              "U", "d2U", "lw", "gw", "hw", "body", "seg", "wint", "wk")
     WARM = ("wth", "wp", "wS", "wk")
 
-    def __init__(self, constants, nw, N1):
+    def __init__(self, constants, nw, N1, nq=NQ):
         m, ns = len(constants["local"]), len(constants["seg"])
-        nf, ni = _buffer_sizes(m, ns, nw, N1)
+        nf, ni = _buffer_sizes(m, ns, nw, N1, nq)
         self.work, self.iwork = np.zeros(nf), np.zeros(ni, np.int64)
-        self.iwork[:_HEADER] = m, ns, nw, N1
+        self.iwork[:_HEADER] = m, ns, nw, N1, nq
         self._bind()
         for name, v in constants.items():
             getattr(self, name)[...] = v
         self.wk[:] = -1
 
     def _bind(self):
+        self.nq = int(self.iwork[4])
         views = _carve(self.work, self.iwork)
         for name, v in zip(self.VIEWS, views):
             setattr(self, name, v)
@@ -540,15 +576,8 @@ class PathSet:
                                         np.array(w.translation, float), s))
                 else:
                     straight.append((a, b, i))
-        # the q columns a segment can depend on: those of the chains its points (and wrap body) move with
-        chain = {0: (NQ, 0), 1: (0, 6), 2: (6, NQ)}  # femur: none; tibia 0-5; patella 6-11
-
-        def columns(*bodies):
-            return min(chain[b][0] for b in bodies), max(chain[b][1] for b in bodies)
-
-        # straight segments (a, b, path, lo, hi): see the _SG_ columns
-        seg = np.array([(a, b, i, *columns(self._body[a], self._body[b])) for a, b, i in straight],
-                       np.int64).reshape(-1, 5)
+        # straight segments (a, b, path): see the _SG_ columns
+        seg = np.array(straight, np.int64).reshape(-1, 3)
         self._n = len(paths)
         # wrap constants (q-independent), as tables for the kernels (the _WI_ and _WF_ columns)
         nw = len(self._wraps)
@@ -560,9 +589,8 @@ class PathSet:
         self._wside = [_ELLIPSOID_SIDES[o.quadrant] if o.kind == "ellipsoid" else (-1, 1.0) for o in objs]
         self._wdims = np.array([o.dimensions if o.kind == "ellipsoid" else (1.0, 1.0, 1.0) for o in objs],
                                float).reshape(nw, 3)
-        wint = np.array([(w[1], w[2], w[4], *columns(self._body[w[1]], self._body[w[2]], w[4]), w[0],
-                          0 if o.kind == "cylinder" else 1, q[0]) for w, o, q in zip(self._wraps, objs, quad)],
-                        np.int64).reshape(nw, 8)
+        wint = np.array([(w[1], w[2], w[4], w[0], 0 if o.kind == "cylinder" else 1, q[0])
+                         for w, o, q in zip(self._wraps, objs, quad)], np.int64).reshape(nw, 6)
         wflt = np.array([(o.radius if o.kind == "cylinder" else 0.0, q[1],
                           o.length if (o.kind == "cylinder" and o.length is not None) else -1.0,
                           *d, _side_code(sd)) for o, q, d, sd in zip(objs, quad, self._wdims, self._wside)],
@@ -571,12 +599,16 @@ class PathSet:
                                wR0=np.array([w[5] for w in self._wraps], float).reshape(nw, 3, 3),
                                wc0=np.array([w[6] for w in self._wraps], float).reshape(nw, 3))
         self._ell_wraps = [j for j, o in enumerate(objs) if o.kind == "ellipsoid"]
-        self.uses_patella = bool(np.any(self._body == 2)) or bool(np.any(wint[:, _WI_BODY] == 2))
+        # the bodies (BODY_INDEX) the points and wraps are fixed to: their Jacobian derivatives are
+        # needed for second order
+        self._bodies_used = tuple(sorted(set(self._body.tolist()) | set(wint[:, _WI_BODY].tolist())))
+        self.uses_patella = BODY_INDEX["patella"] in self._bodies_used
         self._n_points = len(self._local)
 
-    def workspace(self) -> "PathWorkspace":
-        """New buffers for the kernels (constants copied in, no warm start)."""
-        return PathWorkspace(self._constants, self._nw, self.ellipsoid_chords + 1)
+    def workspace(self, nq: int = NQ) -> "PathWorkspace":
+        """New buffers for the kernels (constants copied in, no warm start), for states of ``nq``
+        coordinates."""
+        return PathWorkspace(self._constants, self._nw, self.ellipsoid_chords + 1, nq)
 
     def reset(self) -> None:
         """Nothing to forget: the warm starts live in the workspaces (kept for old callers)."""
@@ -603,38 +635,39 @@ class PathSet:
 
     def evaluate(self, state: KinematicState, second_order: bool = True,
                  workspace: "PathWorkspace | None" = None) -> PathEvaluation:
-        """L (n,), dL/dq (n, 12) and (if ``second_order``) d2L/dq2 (n, 12, 12), exact. ``workspace``:
+        """L (n,), dL/dq (n, nq) and (if ``second_order``) d2L/dq2 (n, nq, nq), exact. ``workspace``:
         the buffers and warm starts to use and update (default: new ones, the wraps solved cold)."""
-        tib, pat = state.tibia, state.patella
+        bodies = state.stacked()
         if second_order:
-            dJt, dJp = tib.jacobian_derivative, pat.jacobian_derivative
-            if dJp is None and not self.uses_patella:
-                dJp = _NO_JACOBIAN_DERIVATIVE  # (no point or wrap of these paths moves with the patella)
-            if dJt is None or dJp is None:
-                raise Knee3dError("second-order paths need the bodies' jacobian_derivative "
-                                  "(compute the kinematics with derivatives=True, patella=True)")
-        else:
-            dJt = dJp = _NO_JACOBIAN_DERIVATIVE
-        ws = self.workspace() if workspace is None else workspace
+            has = bodies.has_derivative
+            for b in self._bodies_used:
+                if not has[b]:
+                    raise Knee3dError("second-order paths need the bodies' jacobian_derivative "
+                                      "(compute the kinematics with derivatives=True, patella=True)")
+        nq = bodies.jacobian.shape[2]
+        ws = self.workspace(nq) if workspace is None else workspace
+        if ws.nq != nq:
+            raise Knee3dError(f"PathSet.evaluate: a workspace for {ws.nq} coordinates, a state of {nq}")
         n, nw = self._n, self._nw
         L = np.zeros(n)
-        dL = np.zeros((n, NQ))
-        d2L = np.zeros((n, NQ, NQ)) if second_order else np.zeros((1, NQ, NQ))
+        dL = np.zeros((n, nq))
+        d2L = np.zeros((n, nq, nq)) if second_order else np.zeros((1, nq, nq))
         pts = np.empty(3 * (self._n_points + 2 * nw + (self.ellipsoid_chords + 1) * nw))
         wstate = np.zeros(nw, np.int64)
         active = np.zeros(n, bool)
-        if _evaluate_kernel(ws.work, ws.iwork, tib.rotation, tib.translation, tib.jacobian, dJt, pat.rotation,
-                            pat.translation, pat.jacobian, dJp, second_order, L, dL, d2L, pts, wstate, active):
+        if _evaluate_kernel(ws.work, ws.iwork, bodies.rotation, bodies.translation, bodies.jacobian,
+                            bodies.jacobian_derivative, bodies.columns, second_order, L, dL, d2L, pts, wstate,
+                            active):
             self._restart(ws, wstate, pts)
-            _finish_wraps(L, dL, d2L, ws.wint, ws.lw, ws.gw, ws.hw, ws.U, ws.d2U, wstate, active, second_order)
+            _finish_wraps(L, dL, d2L, ws.wint, ws.body, bodies.columns, ws.lw, ws.gw, ws.hw, ws.U, ws.d2U, wstate,
+                          active, second_order)
 
         def points():
             x, tangents, vertices = self._points(pts)
             wrap_pts = {}
             for j in np.flatnonzero(wstate != WRAP_STRAIGHT):
                 i, wb, R0, c0, seg = (self._wraps[j][k] for k in (0, 4, 5, 6, 7))
-                RW = np.eye(3) if wb == 0 else (tib.rotation if wb == 1 else pat.rotation)
-                tW = np.zeros(3) if wb == 0 else (tib.translation if wb == 1 else pat.translation)
+                RW, tW = bodies.rotation[wb], bodies.translation[wb]
                 local = vertices[j] if wstate[j] == WRAP_ELLIPSOID else tangents[j]
                 wrap_pts[(i, seg)] = (local @ R0.T + c0) @ RW.T + tW
             out = []

@@ -6,7 +6,8 @@ predictor, Newton, derivatives from the last Newton factor, quadrant test) on ar
 written-out band Cholesky and multi-column solves against dense linear algebra and against the
 one-column solver, the trimmed final model pass against the full model, the compiled quadrant test
 against numpy's mean, the batched warm solve against the per-problem Newton + derivative functions,
-and the warm-start bookkeeping (snapshot/restore, pickling, replaced entries, restarts).
+and the warm-start bookkeeping (snapshot/restore, pickling, replaced entries, restarts); and the
+stacked bodies the kernels take (kinematics.BodyStack: rows, flags, the number of coordinates).
 """
 
 import copy
@@ -25,6 +26,12 @@ from knee3d.muscles import lenhart_pose_to_q
 @pytest.fixture(scope="module")
 def kinematics(params):
     return KneeKinematics(params.shank.mass_kg, params.shank.com_m)
+
+
+@pytest.fixture(scope="module")
+def muscle_set():
+    from knee3d.muscle_parameters import load_muscle_set
+    return load_muscle_set()
 
 
 def _poses():
@@ -335,3 +342,73 @@ def test_first_and_second_order_evaluations_agree(params, kinematics):
     np.testing.assert_allclose(b.length, a.length, rtol=1e-14)
     np.testing.assert_allclose(b.jacobian, a.jacobian, rtol=0, atol=1e-12)
     assert b.hessian is None and a.hessian.shape == (len(ps.names), NQ, NQ)
+
+
+# ----------------------------------------------------------------------------------- the stacked bodies
+
+def test_body_stack_rows_are_the_states_bodies(params, kinematics):
+    """KinematicState.stacked(): row 0 the fixed femur (identity, zeros, no columns), rows 1 and 2
+    the tibia's and patella's arrays as computed; a missing Jacobian derivative is a zero row,
+    flagged; one stack per state (the elements evaluated at it share it)."""
+    q = _poses()[1]
+    for kw in ({}, {"patella": False}, {"derivatives": False}):
+        st = kinematics.compute(q, **kw)
+        s = st.stacked()
+        assert st.stacked() is s
+        assert np.array_equal(s.rotation[0], np.eye(3)) and not s.translation[0].any()
+        assert not s.jacobian[0].any() and not s.jacobian_derivative[0].any()
+        for name in ("tibia", "patella"):
+            b, body = P.BODY_INDEX[name], st.body(name)
+            assert np.array_equal(s.rotation[b], body.rotation) and np.array_equal(s.translation[b], body.translation)
+            assert np.array_equal(s.jacobian[b], body.jacobian)
+            cols = kinematics.body_columns(name)
+            assert tuple(s.columns[b]) == (cols.start, cols.stop)
+            has = body.jacobian_derivative is not None
+            assert s.has_derivative[b] == has
+            assert np.array_equal(s.jacobian_derivative[b], body.jacobian_derivative if has else 0.0 * s.jacobian_derivative[b])
+        assert s.columns[0, 0] == s.columns[0, 1] and s.has_derivative[0]
+
+
+def test_second_order_needs_the_derivatives_of_the_bodies_used(params, kinematics, muscle_set):
+    """Second order needs dJ of every body a path's points or wraps are fixed to, and only those: the
+    ligaments (femur to tibia) evaluate without the patella's."""
+    from knee3d.errors import Knee3dError
+    from knee3d.muscles import MusclePaths
+    st = kinematics.compute(_poses()[1], patella=False)
+    full = kinematics.compute(_poses()[1])
+    lig = _ligament_paths(params)
+    assert _same(lig.evaluate(st), lig.evaluate(full))
+    with pytest.raises(Knee3dError, match="jacobian_derivative"):
+        MusclePaths(muscle_set).evaluate(st)
+    with pytest.raises(Knee3dError, match="jacobian_derivative"):
+        lig.evaluate(kinematics.compute(_poses()[1], derivatives=False))
+    assert lig.evaluate(kinematics.compute(_poses()[1], derivatives=False), second_order=False).hessian is None
+
+
+def test_number_of_coordinates_comes_from_the_state(params, kinematics, muscle_set):
+    """nq is read from the stacked Jacobians: the same bodies with two extra (zero) coordinates give
+    the same lengths, the same derivatives in the first 12 columns and zeros in the others; a
+    workspace is sized for one nq."""
+    from knee3d.errors import Knee3dError
+    from knee3d.kinematics import BodyState, KinematicState
+    from knee3d.muscles import MusclePaths
+
+    def padded(b, extra=2):
+        J = np.zeros((6, NQ + extra))
+        J[:, :NQ] = b.jacobian
+        dJ = np.zeros((6, NQ + extra, NQ + extra))
+        dJ[:, :NQ, :NQ] = b.jacobian_derivative
+        return BodyState(b.rotation, b.translation, J, dJ)
+
+    for ps in (_ligament_paths(params), MusclePaths(muscle_set)):
+        ws, wide = ps.workspace(), ps.workspace(NQ + 2)
+        for q in _poses()[:3]:
+            st = kinematics.compute(q)
+            big = KinematicState(np.concatenate([q, [0.0, 0.0]]), padded(st.tibia), padded(st.patella))
+            a, b = ps.evaluate(st, workspace=ws), ps.evaluate(big, workspace=wide)
+            assert b.jacobian.shape == (len(ps.names), NQ + 2) and b.hessian.shape == (len(ps.names), NQ + 2, NQ + 2)
+            assert np.array_equal(a.length, b.length) and np.array_equal(a.jacobian, b.jacobian[:, :NQ])
+            assert np.array_equal(a.hessian, b.hessian[:, :NQ, :NQ])
+            assert not b.jacobian[:, NQ:].any() and not b.hessian[:, NQ:].any() and not b.hessian[:, :, NQ:].any()
+        with pytest.raises(Knee3dError, match="workspace for 14 coordinates"):
+            ps.evaluate(st, workspace=wide)
