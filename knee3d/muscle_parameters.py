@@ -27,8 +27,9 @@ MUSCLE_NAMES = ("RF", "VMED", "VINT", "VLAT", "BFSH", "BFLH", "TEN", "MEM",
 
 # What each muscle does at the knee: the one definition of the muscle groups (the isometric tasks'
 # agonists, the calibration's force groups, the quadriceps columns). Every muscle of MUSCLE_NAMES is in
-# exactly one group. Data of the muscle vocabulary, like MUSCLE_NAMES (which a muscle file must hold
-# exactly); a muscle file with its own set of muscles would carry its groups in the file.
+# exactly one group. Data of the muscle vocabulary, like MUSCLE_NAMES: a muscle file holds any non-empty
+# set of these muscles (each one must be in a group); a muscle file with muscles of its own would carry
+# their groups in the file.
 MUSCLE_GROUPS = {
     # the quadriceps: they pull on the patella, which the patellar ligament ties to the tibia
     "extensors": ("RF", "VMED", "VINT", "VLAT"),
@@ -105,8 +106,8 @@ class HillConstants:
 
 @dataclass(frozen=True)
 class MuscleSet:
-    """The muscles (in :data:`MUSCLE_NAMES` order), their wrap objects and curve constants. (The
-    shank's mass is knee data: ``KneeParameters.shank``.)"""
+    """The muscles (those of the file, in :data:`MUSCLE_NAMES` order), their wrap objects and curve
+    constants. (The shank's mass is knee data: ``KneeParameters.shank``.)"""
 
     muscles: tuple[MuscleParameters, ...]
     wrap_objects: tuple[WrapObject, ...]
@@ -210,8 +211,10 @@ def _parse_hill(h: dict, src: str) -> HillConstants:
 def load_muscle_set(path: str | Path | None = None) -> MuscleSet:
     """Load and validate a muscle TOML file (None: the packaged default).
 
-    Raises :class:`~knee3d.errors.ParameterError` naming the file and field for a missing muscle,
-    an unknown key, a non-positive force or length, or a non-finite number.
+    The file holds any non-empty set of muscles, each in a muscle group (:data:`MUSCLE_GROUPS`); the
+    set keeps :data:`MUSCLE_NAMES` order. Raises :class:`~knee3d.errors.ParameterError` naming the
+    file and field for no muscle, a muscle in no group, an unknown key, a non-positive force or
+    length, or a non-finite number.
     """
     p = default_muscle_file() if path is None else packaged_file(path)
     src = str(p)
@@ -227,14 +230,19 @@ def load_muscle_set(path: str | Path | None = None) -> MuscleSet:
     wraps = {name: parse_wrap_object(name, t, src)
              for name, t in check_table(data.get("wrap_objects", {}), src, "wrap_objects").items()}
 
-    table = check_table(data["muscles"], src, "muscles")
-    unknown = set(table) - set(MUSCLE_NAMES)
-    if unknown:
-        raise field_error(src, "muscles", f"unknown muscle(s) {sorted(unknown)}; valid names: {', '.join(MUSCLE_NAMES)}")
-    missing = [n for n in MUSCLE_NAMES if n not in table]
-    if missing:
-        raise field_error(src, "muscles", f"missing muscle(s) {missing}")
-    muscles = tuple(_parse_muscle(n, table[n], src) for n in MUSCLE_NAMES)
+    table = check_table(data["muscles"], src, "muscles")  # (TOML keys are unique: no muscle twice)
+    if not table:
+        raise field_error(src, "muscles", f"no muscle (a muscle file holds one or more of {', '.join(MUSCLE_NAMES)})")
+    grouped = {m for group in MUSCLE_GROUPS.values() for m in group}
+    ungrouped = [n for n in table if n not in grouped]
+    if ungrouped:  # (the solvers and the calibration need each muscle's group)
+        rest = ungrouped[1:]
+        also = f" (nor {'is' if len(rest) == 1 else 'are'} {', '.join(rest)})" if rest else ""
+        groups = "; ".join(f"{g}: {', '.join(ms)}" for g, ms in MUSCLE_GROUPS.items())
+        raise field_error(src, f"muscles.{ungrouped[0]}", f"not in any muscle group{also}; the groups "
+                          f"(MUSCLE_GROUPS, knee3d/muscle_parameters.py): {groups}")
+    order = [n for n in MUSCLE_NAMES if n in table] + [n for n in table if n not in MUSCLE_NAMES]
+    muscles = tuple(_parse_muscle(n, table[n], src) for n in order)
     for m in muscles:
         _validate_muscle(m, src, wraps)
     source = data.get("source", {})

@@ -56,7 +56,7 @@ def test_default_file_loads(muscle_set):
 
 
 @pytest.mark.parametrize("old,new,field", [
-    ("[muscles.TFL]", "[muscles.TFLX]", "muscles"),  # unknown + missing muscle
+    ("[muscles.TFL]", "[muscles.TFLX]", "muscles.TFLX: not in any muscle group"),  # a muscle in no group
     ("max_isometric_force = 848.8", "max_isometric_force = -848.8", "muscles.RF.max_isometric_force"),
     ("max_isometric_force = 848.8", "max_isometric_force = nan", "muscles.RF.max_isometric_force"),
     ("max_isometric_force = 848.8", "max_isometric_force = 848.8\nmax_force = 1.0", "unknown key"),
@@ -115,14 +115,37 @@ def test_shank_mass_belongs_to_the_knee_file(tmp_path):
         load_muscle_set(bad)
 
 
-def test_missing_muscle(tmp_path):
+def test_a_muscle_file_holds_any_set_of_muscles(tmp_path, model):
+    """Any non-empty set of the grouped muscles loads, in MUSCLE_NAMES order (here 12: SAR left out),
+    and its paths and Hill model evaluate; no muscle, or a muscle in no group, is one error line
+    naming the file and the field."""
     text = base_muscle_file().read_text()
     start = text.index("# sart_r")
     end = text.index("# tfl_r")
-    bad = tmp_path / "missing.toml"
-    bad.write_text(text[:start] + text[end:])
-    with pytest.raises(ParameterError, match=r"missing muscle\(s\) \['SAR'\]"):
-        load_muscle_set(bad)
+    twelve = tmp_path / "twelve.toml"
+    twelve.write_text(text[:start] + text[end:])
+    ms = load_muscle_set(twelve)
+    assert ms.names == tuple(n for n in MUSCLE_NAMES if n != "SAR")
+    full = load_muscle_set(base_muscle_file())
+    assert all(m == full.muscle(m.name) for m in ms.muscles)
+    st = model[0].compute(lenhart_pose_to_q(math.radians(40.0), math.radians(24.0)))
+    ev, ref = MusclePaths(ms).evaluate(st), MusclePaths(full).evaluate(st)
+    keep = [full.names.index(n) for n in ms.names]
+    assert ev.jacobian.shape == (12, 12) and ev.hessian.shape == (12, 12, 12)
+    np.testing.assert_allclose(ev.length, ref.length[keep], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(ev.jacobian, ref.jacobian[keep], rtol=0, atol=1e-12)
+    assert HillModel(ms).solve(ev.length, np.ones(12)).tendon_force.shape == (12,)
+
+    empty = tmp_path / "empty.toml"
+    empty.write_text(text[:text.index("[muscles.RF]")] + "[muscles]\n")
+    with pytest.raises(ParameterError, match=r"muscles: no muscle") as exc:
+        load_muscle_set(empty)
+    assert str(empty) in str(exc.value) and "\n" not in str(exc.value)
+    stranger = tmp_path / "stranger.toml"
+    stranger.write_text(text.replace("[muscles.TFL]", "[muscles.ADDMAG]"))
+    with pytest.raises(ParameterError, match=r"muscles\.ADDMAG: not in any muscle group") as exc:
+        load_muscle_set(stranger)
+    assert str(stranger) in str(exc.value) and "\n" not in str(exc.value)
 
 
 def test_replace_muscle_is_a_validated_copy(muscle_set):

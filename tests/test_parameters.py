@@ -115,9 +115,26 @@ def test_a_knee_holds_any_set_of_bundles(tmp_path):
     end = text.index("[ligaments.mCAP]")
     p = load_parameters(_write(tmp_path, text[:start] + text[end:]))
     assert p.ligament_names == tuple(n for n in LIGAMENT_NAMES if n != "LCL")
+    # ... and its 11 bundles evaluate (paths, strains, the generalized force's size)
+    from knee3d.kinematics import KneeKinematics
+    from knee3d.ligaments import LigamentSet
+    st = KneeKinematics(p.shank.mass_kg, p.shank.com_m).compute([0.0] * 3 + [0.5] + [0.0] * 8)
+    ev = LigamentSet(p).evaluate(st)
+    assert ev.lengths.shape == (11,) and ev.path.jacobian.shape == (11, 12) and ev.path.hessian.shape == (11, 12, 12)
     p13 = load_parameters(base_parameter_path().with_name("lenhart2015-base-13.toml"))
     assert p13.ligament_names == LIGAMENT_NAMES + ("PFL",)
     assert load_parameters(_write(tmp_path, to_toml(p13))) == p13
+
+
+def test_a_knee_needs_a_bundle(tmp_path):
+    """An empty [ligaments] table is one error line naming the file and the field."""
+    text = base_parameter_path().read_text()
+    start = text.index("[ligaments.")
+    end = text.index("\n[", text.rindex("[ligaments."))  # the table after the last bundle
+    path = _write(tmp_path, text[:start] + "[ligaments]\n" + text[end + 1:])
+    with pytest.raises(ParameterError, match=r"ligaments: no bundle") as exc:
+        load_parameters(path)
+    assert str(path) in str(exc.value) and "\n" not in str(exc.value)
 
 
 def test_bad_bundle_and_bad_toml(tmp_path):

@@ -365,7 +365,8 @@ def test_body_stack_rows_are_the_states_bodies(params, kinematics):
             assert tuple(s.columns[b]) == (cols.start, cols.stop)
             has = body.jacobian_derivative is not None
             assert s.has_derivative[b] == has
-            assert np.array_equal(s.jacobian_derivative[b], body.jacobian_derivative if has else 0.0 * s.jacobian_derivative[b])
+            dJ = body.jacobian_derivative if has else np.zeros_like(s.jacobian_derivative[b])
+            assert np.array_equal(s.jacobian_derivative[b], dJ)
         assert s.columns[0, 0] == s.columns[0, 1] and s.has_derivative[0]
 
 
