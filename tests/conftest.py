@@ -1,3 +1,10 @@
+import os
+
+# the tests' small dense solves run many times faster single-threaded on 2 shared cores (BLAS
+# threads contend with each other and with numba); set before numpy loads, unless the caller chose
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, settings
