@@ -22,9 +22,9 @@ import numba
 import numpy as np
 
 from .contact import TibiofemoralContact as _ContactGeometry
-from .kinematics import FLEXION, KinematicState, cross, point_jacobians_kernel, wrench_kernel
+from .kinematics import FLEXION, cross, point_jacobians_kernel, wrench_kernel
 from .ligaments import LigamentSet, path_accumulate_kernel
-from .model import Accumulator, ConstraintElement, Equation, ForceElement
+from .model import ConstraintElement, Equation, ForceElement
 from .muscles import HillModel, MusclePaths
 from .patellofemoral import PatellofemoralContact
 

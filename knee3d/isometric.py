@@ -54,7 +54,6 @@ from .problems import implicit_derivative as _implicit_derivative
 
 # muscles in neither group (TFL) are agonists where their moment arm points in the task direction
 TASKS = ("extension", "flexion")
-Q_FREE = np.array([0, 1, 2, 4, 5, 6, 7, 8, 9, 10, 11])
 N_UNKNOWNS = 15
 PATELLA_COORDINATES = ("patella_anterior", "patella_proximal", "patella_lateral", "patella_flexion",
                        "patella_rotation", "patella_tilt")

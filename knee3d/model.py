@@ -132,7 +132,6 @@ class KneeModel:
         self.multiplier_names = tuple(self.multiplier_names)
         self.equations = tuple(self.equations)
         self.equation_names = tuple(eq.name for eq in self.equations)
-        self._constraints = tuple(el for el in self.elements if isinstance(el, ConstraintElement))
         # the assembly's plan, taken once: (element, is a constraint, multiplier and equation offsets, count)
         self._plan = tuple((el, isinstance(el, ConstraintElement), self._multiplier_offset[el.name],
                             self._equation_offset[el.name], len(el.multipliers)) for el in self.elements)

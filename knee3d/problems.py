@@ -338,11 +338,6 @@ class EquilibriumProblem(Problem):
             new.q_template[self.model.coordinate(n)] = v
         return new
 
-    def renamed(self, name: str) -> "EquilibriumProblem":
-        new = self._copy()
-        new.name = name
-        return new
-
     def _copy(self):
         new = EquilibriumProblem.__new__(EquilibriumProblem)
         new.__dict__.update(self.__dict__)

@@ -30,10 +30,11 @@ def test_solution_meets_tolerances_and_contact_conditions(knee, deg):
     assert r.converged, r.message
     assert np.all(np.abs(r.residual[:3]) <= opts.force_tol_N)
     assert np.all(np.abs(r.residual[3:]) <= opts.moment_tol_Nm)
-    # recompute independently at the returned pose, with the inner solvers started cold (new data):
-    # the contact points are found again from scratch, so the residual agrees to their precision
+    # recompute independently at the returned pose (the knee's default data: the solve's warm starts);
+    # the contact points take one more Newton step from there, which moves the residual by <= 2e-12 N
+    # (measured 1.7e-12 at 0 deg) against its 1e-6 N tolerance
     res, _, st = knee.residual(r.q[FREE], np.radians(deg), PRELOAD, derivatives=False)
-    np.testing.assert_allclose(res, r.residual, atol=1e-10)
+    np.testing.assert_allclose(res, r.residual, atol=1e-11)
     con = st.contact
     for i, surf in enumerate(knee.contact.femoral_surfaces):
         g = surf.gradient(con.femur_points[i])
