@@ -5,10 +5,11 @@
 Figures (median of repeats, one core, compiled kernels already cached):
 * per component at one pose (45 deg, maximum extension): kinematics, ligaments, tibiofemoral
   contact, patellar stabilizers, muscle paths (with and without second derivatives), Hill solve,
-  patellofemoral contact, and the whole residual + exact Jacobian (``IsometricKnee.evaluate``);
+  patellofemoral contact, and the whole residual + exact Jacobian by the elements' methods
+  (with their outputs) and by the model's compiled assembly (``knee3d.chain``: what Newton iterates on);
 * one warm-started isometric equilibrium (Newton with the exact Jacobian from the solution 1 deg
-  away) and the same solve with scipy.optimize.root (hybr, finite-difference Jacobian, same start,
-  same scaled residual);
+  away), the same with every evaluation by the elements' methods, and the same solve with
+  scipy.optimize.root (hybr, finite-difference Jacobian, same start, same scaled residual);
 * a 91-angle sweep (0-90 deg, continuation, ``isometric_sweep``) and the same 91 angles solved by
   scipy hybr, each from the previous angle's scipy solution (secant predictor as the sweep),
   with the activation of the Newton sweep at that angle.
@@ -35,6 +36,7 @@ from knee3d.isometric import IsometricKnee, IsometricTask, solve_isometric  # no
 from knee3d.muscle_parameters import load_muscle_set  # noqa: E402
 from knee3d.patellofemoral import load_patellofemoral  # noqa: E402
 from knee3d.equilibrium import SolverOptions  # noqa: E402
+from knee3d.problems import EquilibriumProblem  # noqa: E402
 
 
 def median_time(fn, n):
@@ -70,6 +72,8 @@ def components(knee, z, phi, act, rep):
         ("patellofemoral contact", lambda: knee.pf.evaluate(kin, True, workspace=ws["patellofemoral_contact"])),
         ("evaluate: residual + exact Jacobian", lambda: problem.evaluate(data, z)),
         ("evaluate: residual only", lambda: problem.evaluate(data, z, derivatives=False)),
+        ("  the same, compiled assembly (no outputs)", lambda: problem.evaluate(data, z, outputs=False)),
+        ("  residual only, compiled assembly", lambda: problem.evaluate(data, z, derivatives=False, outputs=False)),
     ]
     print("  components at 45 deg (median):")
     for name, fn in rows:
@@ -151,6 +155,14 @@ def main():
         t_sci, s = median_time(scipy_solve, rep)
         print(f"  warm-started equilibrium at 45 deg: {t_new * 1e3:7.2f} ms ({r.iterations} it, "
               f"converged={r.converged})")
+        compiled = EquilibriumProblem.solver_evaluate
+        EquilibriumProblem.solver_evaluate = lambda self, d, z: self.evaluate(d, z)  # the elements' methods only
+        try:
+            t_el, r_el = median_time(lambda: solve_isometric(knee, task, phi, base.z, activation=act, data=data), rep)
+        finally:
+            EquilibriumProblem.solver_evaluate = compiled
+        print(f"    the same with the elements' methods: {t_el * 1e3:7.2f} ms (max |dz| vs compiled "
+              f"{np.abs(r_el.z - r.z).max():.1e})")
         print(f"  scipy hybr FD-Jacobian, same start: {t_sci * 1e3:7.2f} ms ({nfev['n']} fev, success={s.success}, "
               f"max |dz| vs Newton {np.abs(s.x - r.z).max():.1e})")
         angles = np.arange(0, 91, 1.0)

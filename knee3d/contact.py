@@ -48,12 +48,13 @@ import dataclasses
 import functools
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numba
 import numpy as np
 
 from .errors import ContactError
-from .kinematics import BodyState, lu_solve_kernel
+from .kinematics import BodyState, lu_solve_kernel, wrench_kernel
 from .parameters import COMPARTMENTS, KneeParameters
 from .surfaces import Plane, Quadric, QuadricStack
 from .workspace import WarmStart
@@ -253,6 +254,14 @@ class TibiofemoralContact:
         state = ContactState(xs, xs + depth[:, None] * normals, normals, depth, depth / self.layer_thickness,
                              _NAN_2x2, _NAN_2x2x3, F, _NAN_2x2, _NAN_2, peak, float(U), f, df, dx)
         return self.with_details(state) if details else state
+
+    def kernel_parameters(self, workspace: WarmStart, body: int) -> "ContactParameters":
+        """The constants and warm starts :func:`tf_into` reads (``body``: the tibia's row in a BodyStack)."""
+        st = self._stack
+        return ContactParameters(int(body), self.plane_normals_body, self.plane_points_body, workspace.values,
+                                 workspace.known, self._sample_points, self._sample_normals, st.A, st.b, st.c,
+                                 st.hessians, st.hessian_adjugates, st.hessian_determinants, self.aggregate_modulus,
+                                 self.layer_thickness, self._law_codes, 50)
 
     def with_details(self, state: ContactState) -> ContactState:
         """``state`` with the principal radii and directions at its contact points and the contact
@@ -552,3 +561,55 @@ def _tf_forces(J, normals, planes, xs, mus, A, b, H, adjH, detH, modulus, thickn
             for a in range(3):
                 df[i, a, k] = -(ni[a] * dF + F[i] * dn[a, k])
     return depth, dpos, F, U, f, df, dx, peak, -1, False
+
+
+class ContactParameters(NamedTuple):
+    """What :func:`tf_into` reads: the tibia's row in the BodyStack, the plateaus, the warm starts
+    (``warm``, ``known``: a :class:`~knee3d.workspace.WarmStart`'s arrays, updated), the cold-start
+    samples, the condyles' quadrics and the layers."""
+
+    body: int
+    normals_body: np.ndarray
+    points_body: np.ndarray
+    warm: np.ndarray
+    known: np.ndarray
+    sample_points: np.ndarray
+    sample_normals: np.ndarray
+    A: np.ndarray
+    b: np.ndarray
+    c: np.ndarray
+    H: np.ndarray
+    adjH: np.ndarray
+    detH: np.ndarray
+    modulus: np.ndarray
+    thickness: np.ndarray
+    law: np.ndarray
+    max_iter: int
+
+
+@_jit
+def tf_into(p, bodies, tau, dtau, derivatives):
+    """:meth:`TibiofemoralContact.evaluate` (no details) and the contact forces' generalized force
+    tau = J^T [sum f; sum x x f] (with ``derivatives`` its exact q-derivative) added into ``tau``, ``dtau``.
+    Returns 0, or 1 when a contact point is not found or its system is singular, 2 when a layer is
+    crushed (nothing added or committed: the caller evaluates by the class, which raises)."""
+    bi = p.body
+    R, t, J, dJ = bodies.rotation[bi], bodies.translation[bi], bodies.jacobian[bi], bodies.jacobian_derivative[bi]
+    (normals, planes, xs, mus, it, ok, res, singular, depth, dpos, F, U, f, df, dx, peak, crushed) = _tf_evaluate(
+        R, t, J, p.normals_body, p.points_body, p.warm, p.known, p.sample_points, p.sample_normals, p.A, p.b, p.c, p.H,
+        p.adjH, p.detH, p.modulus, p.thickness, p.law, derivatives, p.max_iter)
+    if singular or not (ok[0] and ok[1]):
+        return 1
+    if crushed >= 0:
+        return 2
+    p.warm[:] = xs
+    p.known[:] = True
+    nq = J.shape[1]
+    tt, dt = wrench_kernel(J, dJ, xs, f, df, dx, np.zeros(3), np.zeros((3, nq)), derivatives)
+    for k in range(nq):
+        tau[k] += tt[k]
+    if derivatives:
+        for k in range(nq):
+            for j in range(nq):
+                dtau[k, j] += dt[k, j]
+    return 0

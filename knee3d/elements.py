@@ -17,16 +17,20 @@ on one body give tau = J^T [sum f; sum x x f] (:func:`~knee3d.kinematics.wrench_
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numba
 import numpy as np
 
 from .contact import TibiofemoralContact as _ContactGeometry
-from .kinematics import FLEXION, cross, point_jacobians_kernel, wrench_kernel
-from .ligaments import LigamentSet, path_accumulate_kernel
+from .contact import tf_into
+from .hill import HillParameters, hill_into
+from .kinematics import BODIES, FLEXION, cross, point_jacobians_kernel, wrench_kernel
+from .ligaments import LigamentSet, bundles_into, path_accumulate_kernel
 from .model import ConstraintElement, Equation, ForceElement
 from .muscles import HillModel, MusclePaths
-from .patellofemoral import PatellofemoralContact
+from .paths import PathBuffers, paths_into
+from .patellofemoral import PatellofemoralContact, pf_gaps_into
 
 _jit = numba.njit(cache=True, error_model="numpy", nogil=True)
 
@@ -74,6 +78,11 @@ class PathBundles(ForceElement):
 
     def add(self, kin, inputs, workspace, acc, derivatives):
         return self.ligaments.evaluate_into(kin, acc.tau, acc.dtau_dq, derivatives, workspace=workspace)
+
+    kernel = ("knee3d.elements", "path_bundles_kernel")
+
+    def kernel_parameters(self, workspace):
+        return self.ligaments.kernel_parameters(workspace)
 
     def columns(self, ev) -> dict:
         row = {}
@@ -133,6 +142,14 @@ class Muscles(ForceElement):
                                acc.tau, acc.dtau_dq, derivatives)
         return MuscleEvaluation(p, h, act)
 
+    kernel = ("knee3d.elements", "muscles_kernel")
+
+    def kernel_parameters(self, workspace):
+        return MuscleParameters(self.paths.buffers(workspace), self.hill.kernel_parameters())
+
+    def kernel_inputs(self, inputs):
+        return np.asarray(inputs["activation"], float)
+
     def columns(self, ev) -> dict:
         row = {f"mus_{n}_N": F for n, F in zip(self.names, ev.forces)}
         row["quadriceps_N"] = float(ev.forces[self._extensors].sum())
@@ -166,6 +183,11 @@ class TibiofemoralContact(ForceElement):
             wrench_into_kernel(tib.jacobian, _NO_DJ, con.femur_points, con.forces_on_tibia, _NO_D3, _NO_D3,
                                _ZERO3, _ZERO3N, False, acc.tau, acc.dtau_dq)
         return con
+
+    kernel = ("knee3d.elements", "tibiofemoral_contact_kernel")
+
+    def kernel_parameters(self, workspace):
+        return self.contact.kernel_parameters(workspace, BODIES.index("tibia"))
 
     def columns(self, con) -> dict:
         if np.isnan(con.area).all():
@@ -213,6 +235,17 @@ class Gravity(ForceElement):
                                          b.jacobian_derivative if derivatives else _NO_DJ, self.com_body,
                                          self.mass_kg * np.asarray(g, float), derivatives, acc.tau, acc.dtau_dq)
         return PointForceEvaluation(x[0], f[0], tau)
+
+    kernel = ("knee3d.elements", "gravity_kernel")
+
+    def kernel_parameters(self, workspace):
+        return BodyPointParameters(BODIES.index(self.body), np.asarray(self.com_body, float))
+
+    def kernel_inputs(self, inputs):
+        g = inputs.get("gravity", self.gravity_m_s2)
+        if g is None:
+            return np.zeros(4)
+        return np.concatenate([[1.0], self.mass_kg * np.asarray(g, float)])
 
 
 @_jit
@@ -265,6 +298,18 @@ class TibialRigLoad(ForceElement):
             tau = wrench_into_kernel(J, _NO_DJ, t[None], f, _NO_D3, _NO_D3, moment, _ZERO3N, False, acc.tau,
                                      acc.dtau_dq)
         return PointForceEvaluation(t.copy(), f[0], tau)
+
+    kernel = ("knee3d.elements", "rig_load_kernel")
+
+    def kernel_parameters(self, workspace):
+        return BodyPointParameters(BODIES.index("tibia"), np.zeros(3))
+
+    def kernel_inputs(self, inputs):
+        load = inputs.get("load")
+        if load is None:
+            return np.zeros(5)
+        return np.array([1.0, load.anterior_force_N, load.compression_N, load.varus_moment_Nm,
+                         load.internal_moment_Nm])
 
 
 # ----------------------------------------------------------------------------------------------
@@ -353,6 +398,12 @@ class PatellarLigament(ConstraintElement):
                                             acc.constraint, acc.dconstraint_dq)
         return PatellarLigamentEvaluation(T, float(L), xt[0], xa[0])
 
+    kernel = ("knee3d.elements", "patellar_ligament_kernel")
+
+    def kernel_parameters(self, workspace):
+        return LigamentLineParameters(BODIES.index("tibia"), BODIES.index("patella"), self.tuberosity, self.apex,
+                                      self.length_m)
+
     def columns(self, ev) -> dict:
         return {"patellar_ligament_N": ev.tension_N}
 
@@ -418,6 +469,11 @@ class PatellofemoralFacets(ConstraintElement):
         _facets_into(pf.gap, dgap, pf.d2gap_dq2 if derivatives else _NO_D2G, lam, derivatives, m, e, acc.tau,
                      acc.dtau_dq, acc.unit_force, acc.constraint, acc.dconstraint_dq, acc.dconstraint_dmultiplier)
         return FacetEvaluation(pf, lam)
+
+    kernel = ("knee3d.elements", "facets_kernel")
+
+    def kernel_parameters(self, workspace):
+        return self.contact.kernel_parameters(workspace, BODIES.index("patella"))
 
     def columns(self, ev) -> dict:
         names = self.contact.names
@@ -498,6 +554,11 @@ class PadReaction(ConstraintElement):
                             acc.tau, acc.dtau_dq, acc.unit_force)
         return PadEvaluation(P, x, d, G)
 
+    kernel = ("knee3d.elements", "pad_kernel")
+
+    def kernel_parameters(self, workspace):
+        return BodyPointParameters(BODIES.index("tibia"), self.pad_point_m)
+
 
 @dataclass
 class PadEvaluation:
@@ -505,3 +566,131 @@ class PadEvaluation:
     point: np.ndarray
     direction: np.ndarray
     unit_generalized_force: np.ndarray
+
+
+
+# ----------------------------------------------------------------------------------------------
+# the elements' compiled kernels: one signature for every element,
+#     kernel(parameters, inputs, q, bodies, multipliers, acc, m, e, derivatives) -> status,
+# adding into the accumulator's arrays (``acc``: a :class:`~knee3d.model.AccumulatorArrays`) what the
+# element's ``add``/``add_constraint`` adds; ``parameters`` from its ``kernel_parameters(workspace)``,
+# ``inputs`` from its ``kernel_inputs(inputs)`` (float array). Status 0: added; otherwise nothing
+# is committed and the model evaluates by the elements' methods (which restart, or raise the error).
+
+class MuscleParameters(NamedTuple):
+    paths: PathBuffers
+    hill: HillParameters
+
+
+class BodyPointParameters(NamedTuple):
+    """A body's row in the BodyStack and a point on it (body frame, m)."""
+
+    body: int
+    point: np.ndarray
+
+
+class LigamentLineParameters(NamedTuple):
+    tibia: int
+    patella: int
+    tuberosity: np.ndarray
+    apex: np.ndarray
+    length: float
+
+
+@_jit
+def path_bundles_kernel(p, x, q, bodies, lam, acc, m, e, derivatives):
+    return bundles_into(p, bodies, acc.tau, acc.dtau_dq, derivatives)
+
+
+@_jit
+def muscles_kernel(p, x, q, bodies, lam, acc, m, e, derivatives):
+    if paths_into(p.paths, bodies, derivatives):
+        return 1
+    if not hill_into(p.hill, p.paths.L, x):
+        return 2
+    path_accumulate_kernel(p.hill.tendon_force, p.hill.dforce_dlength, p.paths.dL, p.paths.d2L, acc.tau, acc.dtau_dq,
+                           derivatives)
+    return 0
+
+
+@_jit
+def tibiofemoral_contact_kernel(p, x, q, bodies, lam, acc, m, e, derivatives):
+    return tf_into(p, bodies, acc.tau, acc.dtau_dq, derivatives)
+
+
+@_jit
+def gravity_kernel(p, x, q, bodies, lam, acc, m, e, derivatives):
+    if x[0] == 0.0:
+        return 0
+    b = p.body
+    _gravity_into_kernel(bodies.rotation[b], bodies.translation[b], bodies.jacobian[b], bodies.jacobian_derivative[b],
+                         p.point, x[1:4], derivatives, acc.tau, acc.dtau_dq)
+    return 0
+
+
+@_jit
+def rig_load_kernel(p, x, q, bodies, lam, acc, m, e, derivatives):
+    """:meth:`TibialRigLoad.add` (x = [on, anterior N, compression N, varus N m, internal N m])."""
+    if x[0] == 0.0:
+        return 0
+    b = p.body
+    R, t, J, dJ = bodies.rotation[b], bodies.translation[b], bodies.jacobian[b], bodies.jacobian_derivative[b]
+    nq = J.shape[1]
+    phi = q[FLEXION]
+    ant, comp, varus, internal = x[1], x[2], x[3], x[4]
+    ee = np.array([np.cos(phi), -np.sin(phi), 0.0])
+    de = np.zeros((3, nq))
+    de[0, FLEXION] = -np.sin(phi)
+    de[1, FLEXION] = -np.cos(phi)
+    y = np.array([R[0, 1], R[1, 1], R[2, 1]])
+    dy = np.empty((3, nq))
+    for k in range(nq):
+        w0, w1, w2 = J[3, k], J[4, k], J[5, k]
+        dy[0, k] = w1 * y[2] - w2 * y[1]
+        dy[1, k] = w2 * y[0] - w0 * y[2]
+        dy[2, k] = w0 * y[1] - w1 * y[0]
+    f = np.empty((1, 3))
+    moment = np.empty(3)
+    df = np.empty((1, 3, nq))
+    dmoment = np.empty((3, nq))
+    for a in range(3):
+        f[0, a] = ant * ee[a] + comp * y[a]
+        moment[a] = varus * ee[a] + internal * y[a]
+        for k in range(nq):
+            df[0, a, k] = ant * de[a, k] + comp * dy[a, k]
+            dmoment[a, k] = varus * de[a, k] + internal * dy[a, k]
+    x0 = np.empty((1, 3))
+    for a in range(3):
+        x0[0, a] = t[a]
+    wrench_into_kernel(J, dJ, x0, f, df, point_jacobians_kernel(x0, J), moment, dmoment, derivatives, acc.tau,
+                       acc.dtau_dq)
+    return 0
+
+
+@_jit
+def patellar_ligament_kernel(p, x, q, bodies, lam, acc, m, e, derivatives):
+    bt, bp = p.tibia, p.patella
+    _patellar_ligament_into(bodies.rotation[bt], bodies.translation[bt], bodies.jacobian[bt],
+                            bodies.jacobian_derivative[bt], bodies.rotation[bp], bodies.translation[bp],
+                            bodies.jacobian[bp], bodies.jacobian_derivative[bp], p.tuberosity, p.apex, derivatives,
+                            lam[m], p.length, m, e, acc.tau, acc.dtau_dq, acc.unit_force, acc.constraint,
+                            acc.dconstraint_dq)
+    return 0
+
+
+@_jit
+def facets_kernel(p, x, q, bodies, lam, acc, m, e, derivatives):
+    status = pf_gaps_into(p, bodies, derivatives)
+    if status:
+        return status
+    _facets_into(p.gap, p.dgap, p.d2gap, lam[m:m + 2], derivatives, m, e, acc.tau, acc.dtau_dq, acc.unit_force,
+                 acc.constraint, acc.dconstraint_dq, acc.dconstraint_dmultiplier)
+    return 0
+
+
+@_jit
+def pad_kernel(p, x, q, bodies, lam, acc, m, e, derivatives):
+    b = p.body
+    _pad_into(bodies.rotation[b], bodies.translation[b], bodies.jacobian[b], bodies.jacobian_derivative[b], p.point,
+              derivatives, lam[m], m, acc.tau, acc.dtau_dq, acc.unit_force)
+    return 0

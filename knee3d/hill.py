@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numba
 import numpy as np
@@ -155,6 +156,16 @@ class HillModel:
                             tendon_length=lt, normalized_fiber_length=ln, converged=converged, iterations=int(it))
 
 
+    def kernel_parameters(self, tol: float = 1e-10, max_iter: int = 100) -> "HillParameters":
+        """The constants :func:`hill_into` reads (taken now: a changed model needs new ones)."""
+        kind, consts, act, pas = self._curves
+        F0, l0, lts, width = (np.asarray(v, float) for v in (self.F0, self.l0, self.lts, self.width))
+        n = F0.size
+        return HillParameters(F0, l0, lts, width, float(self.hill.tendon_strain_at_one_norm_force), int(kind), consts,
+                              np.asarray(self.passive_strain, float), act[0], act[1], act[2], pas[0], pas[1], pas[2],
+                              float(tol), int(max_iter), np.zeros(n), np.zeros(n))
+
+
 THELEN, MILLARD = 0, 1
 
 
@@ -276,3 +287,39 @@ def _hill_solve_kernel(L, act, F0, l0, lts, width, eps, kind, consts, pe_strain,
             lt_out[m] = lts[m] * (1 + eps * F / F0[m])
             ln_out[m] = lm / l0[m]
     return F_out, dF_out, lm_out, alpha_out, lt_out, ln_out, r_out, conv, it_all
+
+
+class HillParameters(NamedTuple):
+    """What :func:`hill_into` reads (the arrays of :meth:`HillModel.solve`) and its two outputs."""
+
+    F0: np.ndarray
+    l0: np.ndarray
+    lts: np.ndarray
+    width: np.ndarray
+    tendon_strain: float
+    kind: int
+    consts: np.ndarray
+    passive_strain: np.ndarray
+    axp: np.ndarray
+    ayp: np.ndarray
+    aend: np.ndarray
+    pxp: np.ndarray
+    pyp: np.ndarray
+    pend: np.ndarray
+    tol: float
+    max_iter: int
+    tendon_force: np.ndarray  # (n,) N, written by the kernel
+    dforce_dlength: np.ndarray  # (n,) N/m, written by the kernel
+
+
+@_jit
+def hill_into(h, L, act):
+    """:meth:`HillModel.solve` in compiled code: F_T and dF_T/dL_MT into ``h.tendon_force``,
+    ``h.dforce_dlength``. Returns True when every muscle converged (else the caller solves with
+    :meth:`HillModel.solve`, which names the muscles)."""
+    F, dF, lm, alpha, lt, ln, r, conv, it = _hill_solve_kernel(L, act, h.F0, h.l0, h.lts, h.width, h.tendon_strain,
+                                                              h.kind, h.consts, h.passive_strain, h.axp, h.ayp,
+                                                              h.aend, h.pxp, h.pyp, h.pend, h.tol, h.max_iter)
+    h.tendon_force[:] = F
+    h.dforce_dlength[:] = dF
+    return conv.all()

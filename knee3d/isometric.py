@@ -237,7 +237,19 @@ class IsometricKnee(DefaultData):
         """:meth:`activation` with the moment arms of the muscles of neither group (TFL) taken at the
         reference pose of the angle (tibia in pure flexion, every other coordinate 0), so that the
         activation is a function of the task and the angle only, not of a sweep's path (TFL's
-        flexion moment arm changes sign near 40 deg)."""
+        flexion moment arm changes sign near 40 deg). Remembered per (task, angle): a pure function
+        of them, asked for at every solve."""
+        key = (task.name, task.cocontraction, float(flexion_rad))
+        memo = self.__dict__.setdefault("_activation_memo", {})
+        a = memo.get(key)
+        if a is None:
+            if len(memo) >= 4096:
+                memo.clear()
+            a = memo[key] = self._task_activation(task, flexion_rad)
+            a.setflags(write=False)
+        return a
+
+    def _task_activation(self, task: IsometricTask, flexion_rad: float) -> np.ndarray:
         q = np.zeros(NQ)
         q[FLEXION] = flexion_rad
         ma = np.zeros(len(self.muscle_names))

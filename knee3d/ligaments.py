@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import functools
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numba
 import numpy as np
@@ -29,7 +30,7 @@ import numpy as np
 from .kinematics import KinematicState, KneeKinematics
 from .parameters import KneeParameters
 from .path_parameters import PathPoint, WrapAssignment
-from .paths import PathEvaluation, PathSet
+from .paths import PathBuffers, PathEvaluation, PathSet, paths_into
 
 
 def blankevoort_force(strain, stiffness, transition_strain):
@@ -159,6 +160,20 @@ class LigamentSet:
         return LigamentState(ev.length, eps, T, dT, ev, float(U))
 
 
+    def kernel_parameters(self, workspace) -> "BundleParameters":
+        """The constants and buffers :func:`bundles_into` reads, on the paths' ``workspace``."""
+        return BundleParameters(self.paths.buffers(workspace), np.asarray(self.slack_length, float),
+                                np.asarray(self.stiffness, float), float(self.transition_strain),
+                                np.zeros(len(self.names)), np.zeros(len(self.names)))
+
+    def state_from(self, params: "BundleParameters", bodies, derivatives: bool) -> LigamentState:
+        """The :class:`LigamentState` of the last :func:`bundles_into` on ``params`` at ``bodies`` (copies)."""
+        ev = self.paths.evaluation_from(params.paths, bodies, derivatives)
+        L = ev.length
+        eps, T, dT, U = _blankevoort_kernel(L, self.slack_length, self.stiffness, self.transition_strain)
+        return LigamentState(L, eps, T, dT, ev, float(U))
+
+
 @dataclass(frozen=True)
 class _Path:
     points: tuple
@@ -233,3 +248,29 @@ def path_force_derivative_kernel(T, dT, dL, d2L):
             for b in range(n):
                 out[a, b] -= ga * dL[i, b] + T[i] * d2L[i, a, b]
     return out
+
+
+class BundleParameters(NamedTuple):
+    """What :func:`bundles_into` reads: the paths' buffers and the Blankevoort constants."""
+
+    paths: PathBuffers
+    slack_length: np.ndarray
+    stiffness: np.ndarray
+    transition_strain: float
+    tension: np.ndarray  # (n,) N, written by the kernel
+    strain: np.ndarray  # (n,), written by the kernel
+
+
+@_jit
+def bundles_into(p, bodies, tau, dtau, derivatives):
+    """The bundles' paths (:func:`~knee3d.paths.paths_into`), Blankevoort tensions and the generalized
+    force -sum T dL/dq (with ``derivatives`` its q-derivative) added into ``tau``, ``dtau``. Returns the
+    paths' unsolved wrap count (0: done; > 0: nothing added)."""
+    nfail = paths_into(p.paths, bodies, derivatives)
+    if nfail:
+        return nfail
+    eps, T, dT, U = _blankevoort_into_kernel(p.paths.L, p.slack_length, p.stiffness, p.transition_strain,
+                                             p.paths.dL, p.paths.d2L, tau, dtau, derivatives)
+    p.tension[:] = T
+    p.strain[:] = eps
+    return 0

@@ -30,11 +30,24 @@ from __future__ import annotations
 import copy
 import threading
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
+from . import chain
 from .errors import Knee3dError
 from .kinematics import KinematicState, KneeKinematics
+
+
+class AccumulatorArrays(NamedTuple):
+    """An :class:`Accumulator`'s arrays, as compiled kernels take them."""
+
+    tau: np.ndarray
+    dtau_dq: np.ndarray
+    unit_force: np.ndarray
+    constraint: np.ndarray
+    dconstraint_dq: np.ndarray
+    dconstraint_dmultiplier: np.ndarray
 
 
 class Accumulator:
@@ -57,6 +70,10 @@ class Accumulator:
         self.dconstraint_dmultiplier = np.zeros((n_equations, n_multipliers))
         self.evaluations: dict = {}
 
+    def arrays(self) -> AccumulatorArrays:
+        return AccumulatorArrays(self.tau, self.dtau_dq, self.unit_force, self.constraint, self.dconstraint_dq,
+                                 self.dconstraint_dmultiplier)
+
 
 @dataclass(frozen=True)
 class Equation:
@@ -78,9 +95,21 @@ class ForceElement:
     multipliers: tuple = ()  # constraint elements: names of their multipliers (with units)
     equations: tuple = ()  # constraint elements: their Equation s
 
+    # the compiled kernel (module, function) of the contract in knee3d.elements (None: the element is
+    # added by its methods only, and a model with it is assembled by them)
+    kernel: tuple | None = None
+
     def workspace(self):
         """A new mutable workspace (scratch, warm starts) for one KneeData; None if stateless."""
         return None
+
+    def kernel_parameters(self, workspace):
+        """The named structure the kernel reads (constants, and the buffers of ``workspace``)."""
+        return None
+
+    def kernel_inputs(self, inputs: dict) -> np.ndarray:
+        """The element's inputs packed for its kernel (a float array)."""
+        return _NO_INPUTS
 
     def add(self, kin: KinematicState, inputs: dict, workspace, acc: Accumulator, derivatives: bool):
         """Add the generalized force at ``kin`` (and with ``derivatives`` its q-derivative) into
@@ -90,6 +119,9 @@ class ForceElement:
     def columns(self, evaluation) -> dict:
         """Named outputs of one evaluation (CSV columns: degrees and millimetres at this edge)."""
         return {}
+
+
+_NO_INPUTS = np.zeros(0)
 
 
 class ConstraintElement(ForceElement):
@@ -136,6 +168,35 @@ class KneeModel:
         self._plan = tuple((el, isinstance(el, ConstraintElement), self._multiplier_offset[el.name],
                             self._equation_offset[el.name], len(el.multipliers)) for el in self.elements)
         self._patella_derivatives = any(getattr(el, "uses_patella", True) for el in self.elements)
+        self._compiled = None
+
+    @property
+    def compiled(self):
+        """The compiled assembly of every element's kernel (``knee3d.chain``), or None when an element
+        has no kernel (then :meth:`assemble_compiled` is not available)."""
+        if self._compiled is None:
+            if any(el.kernel is None for el in self.elements):
+                self._compiled = False
+            else:
+                self._compiled = chain.assembly([el.kernel for el in self.elements],
+                                                [(m, e) for _, _, m, e, _ in self._plan])
+        return self._compiled or None
+
+    def assemble_compiled(self, data: "KneeData", q, multipliers, inputs: dict, derivatives: bool = True):
+        """:meth:`assemble` in one compiled call, without the elements' evaluations: returns (kin, acc,
+        status), acc the data's reused accumulator (overwritten by the next call). status 0: done;
+        otherwise the number (from 1) of the element whose kernel could not finish (nothing of it was
+        committed): evaluate by :meth:`assemble`, which restarts its inner solvers or raises."""
+        fn = self.compiled
+        kin = self.kinematics.compute(q, derivatives, self._patella_derivatives, data=data.pin)
+        acc = data.compiled_accumulator()
+        status = fn(kin.q, kin.stacked(), multipliers, acc[1], derivatives, *data.kernel_arguments(inputs, self))
+        return kin, acc[0], status
+
+    def __getstate__(self):
+        state = dict(self.__dict__)
+        state["_compiled"] = None  # (a dispatcher of a generated module: built again where it is needed)
+        return state
 
     def element(self, name: str) -> ForceElement:
         try:
@@ -232,6 +293,43 @@ class KneeData:
         self.model = model
         self.pin = model.kinematics.create_pin_data()
         self.workspaces = {el.name: el.workspace() for el in model.elements}
+        self._bound = None
+        self._acc = None
+        self._args = None
+
+    def kernel_parameters(self, model: KneeModel | None = None) -> tuple:
+        """The kernel parameters of every element of ``model`` (default: this data's; another model
+        with the same elements may evaluate with this data, e.g. a perturbed copy) on this data's
+        workspaces, built once per model."""
+        model = self.model if model is None else model
+        if self._bound is None or self._bound[0] is not model:
+            self._bound = (model, tuple(el.kernel_parameters(self.workspaces[el.name]) for el in model.elements))
+            self._args = None
+        return self._bound[1]
+
+    def kernel_arguments(self, inputs: dict, model: KneeModel | None = None) -> tuple:
+        """(p0, x0, p1, x1, ...): every element's kernel parameters and packed ``inputs``, kept for the
+        last model and inputs seen (the same dict holding the same objects: a problem's Newton iterations)."""
+        model = self.model if model is None else model
+        key = (model, inputs, tuple(inputs.values()))  # (references: the objects stay alive, their ids unique)
+        last = self._args
+        if last is not None and last[0][0] is model and last[0][1] is inputs and len(last[0][2]) == len(key[2]) \
+                and all(a is b for a, b in zip(last[0][2], key[2])):
+            return last[1]
+        args = []
+        for el, p in zip(model.elements, self.kernel_parameters(model)):
+            args.append(p)
+            args.append(el.kernel_inputs(inputs))
+        self._args = (key, tuple(args))
+        return self._args[1]
+
+    def compiled_accumulator(self):
+        """(Accumulator, its AccumulatorArrays) reused by every compiled assembly of this data."""
+        if self._acc is None:
+            m = self.model
+            acc = Accumulator(m.nq, len(m.multiplier_names), len(m.equations))
+            self._acc = (acc, acc.arrays())
+        return self._acc
 
     def snapshot(self) -> dict:
         return {name: (None if ws is None else ws.snapshot()) for name, ws in self.workspaces.items()}
@@ -245,6 +343,11 @@ class KneeData:
     def reset(self) -> None:
         """Forget every warm start (the next evaluation starts its inner solvers cold)."""
         self.workspaces = {el.name: el.workspace() for el in self.model.elements}
+        self.forget_kernel_arguments()
+
+    def forget_kernel_arguments(self) -> None:
+        """Drop the kernels' bindings to the workspaces (after the workspaces are replaced)."""
+        self._bound = self._acc = self._args = None
 
     def __deepcopy__(self, memo) -> "KneeData":
         return self.copy()
@@ -254,4 +357,5 @@ class KneeData:
         new.model = self.model
         new.pin = self.model.kinematics.create_pin_data()
         new.workspaces = {k: copy.deepcopy(v) for k, v in self.workspaces.items()}
+        new.forget_kernel_arguments()
         return new

@@ -45,6 +45,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numba
 import numpy as np
@@ -726,6 +727,16 @@ class PatellofemoralContact:
                                           int(iters.sum()), dg, d2g, dx, s[:, 2:].copy(), fwithin)
 
 
+    def kernel_parameters(self, workspace: WarmStart, body: int, nq: int = 12) -> "FacetParameters":
+        """The constants and warm starts :func:`pf_gaps_into` reads (``body``: the patella's row in a
+        BodyStack) and its outputs: gaps (2,), dg/dq (2, nq), d2g/dq2 (2, nq, nq)."""
+        return FacetParameters(int(body), self.facet_frames_body, self.facet_points_body, self.facet_curvatures,
+                               np.asarray(self._flat, bool), self._par2, workspace.values, workspace.known,
+                               self._sample_u, self._sample_x, self._sample_off, self._theta_range,
+                               self._support_theta, self._support_lo, self._support_hi, self._support_off,
+                               self._outline_u, self._outline_v, self._outline_off, 40, np.zeros(2),
+                               np.zeros((2, nq)), np.zeros((2, nq, nq)))
+
 _NO_DJ = np.zeros((6, 12, 12))
 
 
@@ -860,3 +871,66 @@ def seat_patella(contact: PatellofemoralContact, kinematics, q, flexion_ratio: f
         q[6:9] += step * min(1.0, 0.005 / max(nrm, 1e-300))
     raise ContactError(f"seat_patella: no seated patella at knee flexion {math.degrees(q[3]):.1f} deg "
                        f"after {max_iter} iterations (residual {res:.3e} m)")
+
+
+class FacetParameters(NamedTuple):
+    """What :func:`pf_gaps_into` reads (the arrays of :meth:`PatellofemoralContact.evaluate`, the warm
+    starts ``warm``/``known`` updated) and writes (``gap``, ``dgap``, ``d2gap``)."""
+
+    body: int
+    frames_body: np.ndarray
+    points_body: np.ndarray
+    curvatures: np.ndarray
+    flat: np.ndarray
+    par2: np.ndarray
+    warm: np.ndarray
+    known: np.ndarray
+    sample_u: np.ndarray
+    sample_x: np.ndarray
+    sample_off: np.ndarray
+    theta_range: np.ndarray
+    support_theta: np.ndarray
+    support_lo: np.ndarray
+    support_hi: np.ndarray
+    support_off: np.ndarray
+    outline_u: np.ndarray
+    outline_v: np.ndarray
+    outline_off: np.ndarray
+    max_iter: int
+    gap: np.ndarray
+    dgap: np.ndarray
+    d2gap: np.ndarray
+
+
+@_jit
+def pf_gaps_into(p, bodies, derivatives):
+    """The facets' gaps g (2,) and dg/dq (2, nq) (with ``derivatives`` also d2g/dq2; without, dg/dq
+    by the envelope theorem -J^T [n; x x n]) into ``p.gap``, ``p.dgap``, ``p.d2gap``, the warm starts
+    updated. Returns 0, or 1 when a contact pair is not found (nothing committed: the caller
+    evaluates by :meth:`PatellofemoralContact.evaluate`, which raises)."""
+    bi = p.body
+    R, t, J, dJ = bodies.rotation[bi], bodies.translation[bi], bodies.jacobian[bi], bodies.jacobian_derivative[bi]
+    (n, y, s, found, iters, last, x, gap, within, curv, dirs, dg, d2g, dx, fwithin) = _pf_state(
+        R, t, J, dJ, derivatives, p.frames_body, p.points_body, p.curvatures, p.flat, p.par2, p.warm.copy(),
+        p.known.copy(), p.sample_u, p.sample_x, p.sample_off, p.theta_range, p.support_theta, p.support_lo,
+        p.support_hi, p.support_off, p.outline_u, p.outline_v, p.outline_off, p.max_iter)
+    if not (found[0] and found[1]):
+        return 1
+    p.warm[:] = s
+    p.known[:] = True
+    nq = J.shape[1]
+    for i in range(2):
+        p.gap[i] = gap[i]
+        if derivatives:
+            for k in range(nq):
+                p.dgap[i, k] = dg[i, k]
+                for j in range(nq):
+                    p.d2gap[i, k, j] = d2g[i, k, j]
+        else:
+            c0 = x[i, 1] * n[i, 2] - x[i, 2] * n[i, 1]
+            c1 = x[i, 2] * n[i, 0] - x[i, 0] * n[i, 2]
+            c2 = x[i, 0] * n[i, 1] - x[i, 1] * n[i, 0]
+            for k in range(nq):
+                p.dgap[i, k] = -(n[i, 0] * J[0, k] + n[i, 1] * J[1, k] + n[i, 2] * J[2, k]
+                                 + c0 * J[3, k] + c1 * J[4, k] + c2 * J[5, k])
+    return 0

@@ -36,6 +36,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numba
 import numpy as np
@@ -485,6 +486,39 @@ def _evaluate_kernel(work, iwork, R, t, J, dJ, cols, second_order, L, dL, d2L, p
     return nfail
 
 
+class PathBuffers(NamedTuple):
+    """A :class:`PathWorkspace`'s two buffers and the output arrays of one PathSet evaluation, for
+    compiled callers (:func:`paths_into`): L (n,), dL (n, nq), d2L (n, nq, nq), the world points,
+    the wraps' states and the paths' wrap-contact flags."""
+
+    work: np.ndarray
+    iwork: np.ndarray
+    L: np.ndarray
+    dL: np.ndarray
+    d2L: np.ndarray
+    pts: np.ndarray
+    state: np.ndarray
+    active: np.ndarray
+
+
+@_jit
+def paths_into(b, bodies, second_order):
+    """:meth:`PathSet.evaluate` in compiled code on the buffers ``b`` (:class:`PathBuffers`, outputs
+    zeroed here) at the stacked bodies ``bodies`` (:class:`~knee3d.kinematics.BodyStack`). Returns
+    the number of ellipsoid problems the warm-started solver left unsolved (0: L, dL, d2L are final
+    and the warm starts updated; > 0: nothing committed, the caller evaluates by :meth:`PathSet.evaluate`,
+    whose restarts solve them)."""
+    b.L[:] = 0.0
+    b.dL[:] = 0.0
+    if second_order:
+        b.d2L[:] = 0.0
+    b.state[:] = 0
+    b.active[:] = False
+    return _evaluate_kernel(b.work, b.iwork, bodies.rotation, bodies.translation, bodies.jacobian,
+                            bodies.jacobian_derivative, bodies.columns, second_order, b.L, b.dL, b.d2L, b.pts,
+                            b.state, b.active)
+
+
 class PathWorkspace:
     """The compiled kernels' two buffers of one PathSet (:func:`_carve`: constants, warm starts,
     scratch; zeros where the kernels never write: structurally zero columns of dx, d2x, U, d2U)
@@ -613,6 +647,13 @@ class PathSet:
     def reset(self) -> None:
         """Nothing to forget: the warm starts live in the workspaces (kept for old callers)."""
 
+    def buffers(self, workspace: "PathWorkspace") -> PathBuffers:
+        """:class:`PathBuffers` on ``workspace`` (its warm starts and scratch) with new output arrays."""
+        n, nw, nq = self._n, self._nw, workspace.nq
+        return PathBuffers(workspace.work, workspace.iwork, np.zeros(n), np.zeros((n, nq)), np.zeros((n, nq, nq)),
+                           np.empty(3 * (self._n_points + 2 * nw + (self.ellipsoid_chords + 1) * nw)),
+                           np.zeros(nw, np.int64), np.zeros(n, bool))
+
     def _points(self, pts):
         return _carve_points(pts, self._n_points, self._nw, self.ellipsoid_chords + 1)
 
@@ -662,6 +703,14 @@ class PathSet:
             _finish_wraps(L, dL, d2L, ws.wint, ws.body, bodies.columns, ws.lw, ws.gw, ws.hw, ws.U, ws.d2U, wstate,
                           active, second_order)
 
+        return self._evaluation(L, dL, d2L if second_order else None, pts, wstate, active, bodies)
+
+    def evaluation_from(self, b: PathBuffers, bodies, second_order: bool) -> PathEvaluation:
+        """The :class:`PathEvaluation` of the last :func:`paths_into` on ``b`` at ``bodies`` (copies)."""
+        return self._evaluation(b.L.copy(), b.dL.copy(), b.d2L.copy() if second_order else None, b.pts.copy(),
+                                b.state.copy(), b.active.copy(), bodies)
+
+    def _evaluation(self, L, dL, d2L, pts, wstate, active, bodies) -> PathEvaluation:
         def points():
             x, tangents, vertices = self._points(pts)
             wrap_pts = {}
@@ -680,4 +729,4 @@ class PathSet:
                 out.append(np.concatenate(chain))
             return tuple(out)
 
-        return PathEvaluation(L, dL, d2L if second_order else None, _PathPoints(n, points), active)
+        return PathEvaluation(L, dL, d2L, _PathPoints(self._n, points), active)

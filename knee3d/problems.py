@@ -89,13 +89,16 @@ class Evaluation:
     """The problem at one z: residual, Jacobian (or None), q, multipliers and the elements'
     evaluations (``acc.evaluations``)."""
 
-    __slots__ = ("z", "q", "multipliers", "kin", "acc", "r", "J")
+    __slots__ = ("z", "q", "multipliers", "kin", "acc", "r", "J", "compiled")
 
-    def __init__(self, z, q, multipliers, kin, acc, r, J):
+    def __init__(self, z, q, multipliers, kin, acc, r, J, compiled: bool = False):
         self.z, self.q, self.multipliers, self.kin, self.acc, self.r, self.J = z, q, multipliers, kin, acc, r, J
+        self.compiled = compiled  # True: residual and Jacobian only (no element evaluations)
 
     @property
     def evaluations(self) -> dict:
+        if self.compiled:
+            raise Knee3dError("a compiled evaluation has no element evaluations: evaluate with outputs=True")
         return self.acc.evaluations
 
 
@@ -148,8 +151,13 @@ class Problem:
             s[b.slice] = b.merit_scale
         return s
 
-    def evaluate(self, data: KneeData, z, derivatives: bool = True) -> Evaluation:
+    def evaluate(self, data: KneeData, z, derivatives: bool = True, outputs: bool = True) -> Evaluation:
         raise NotImplementedError
+
+    def solver_evaluate(self, data: KneeData, z) -> Evaluation:
+        """The evaluation :func:`newton` iterates on (residual and Jacobian; a compiled one where the
+        problem has it: then :func:`newton` evaluates the solution's outputs once at the end)."""
+        return self.evaluate(data, z)
 
     def converged(self, r, options: SolverOptions) -> bool:
         return all(np.abs(r[b.slice]).max() <= b.tolerance for b in self.equation_blocks)
@@ -367,12 +375,24 @@ class EquilibriumProblem(Problem):
                                   self.moment_scale_m, self.recoverable, name or f"{self.name} (reduced)")
 
     # -- evaluation -----------------------------------------------------------------------------
-    def evaluate(self, data: KneeData, z, derivatives: bool = True) -> Evaluation:
-        """Residual and (with ``derivatives``) its exact Jacobian at ``z``."""
+    def evaluate(self, data: KneeData, z, derivatives: bool = True, outputs: bool = True) -> Evaluation:
+        """Residual and (with ``derivatives``) its exact Jacobian at ``z``. With ``outputs=False`` the
+        model's compiled assembly is used where it has one (``KneeModel.assemble_compiled``: the same
+        sums in one call, no element evaluations: ``Evaluation.acc`` is None); where a kernel cannot
+        finish, the elements' methods evaluate instead (they restart their inner solvers or raise)."""
         z = np.asarray(z, float)
         q = self.q(z)
         lam = self.multipliers(z)
-        kin, acc = self.model.assemble(data, q, lam, self.inputs, derivatives)
+        acc = None
+        if not outputs and self.model.compiled is not None:
+            kin, acc, status = self.model.assemble_compiled(data, q, lam, self.inputs, derivatives)
+            if status:
+                acc = None
+        if acc is None:
+            kin, acc = self.model.assemble(data, q, lam, self.inputs, derivatives)
+            keep = acc
+        else:
+            keep = None  # (the compiled accumulator is reused by the next call)
         rows, eqs = self.balanced, self.equation_index
         r = np.concatenate([acc.tau[rows], acc.constraint[eqs]])
         J = None
@@ -387,7 +407,10 @@ class EquilibriumProblem(Problem):
                 J[nb:, :nf] = acc.dconstraint_dq.take(t2).reshape(ne, nf)
                 if nm:
                     J[nb:, nf:] = acc.dconstraint_dmultiplier.take(t3).reshape(ne, nm)
-        return Evaluation(z, q, lam, kin, acc, r, J)
+        return Evaluation(z, q, lam, kin, keep, r, J, keep is None)
+
+    def solver_evaluate(self, data: KneeData, z) -> Evaluation:
+        return self.evaluate(data, z, True, outputs=False)
 
     def converged(self, r, options: SolverOptions) -> bool:
         """Every equation block within its tolerance (forces, moments: the options'; constraints: theirs)."""
@@ -480,13 +503,21 @@ def newton(problem: Problem, data: KneeData, z0, options: SolverOptions = Solver
     cond = np.inf
     recoverable = problem.recoverable
     try:
-        ev = problem.evaluate(data, z)
+        ev = problem.solver_evaluate(data, z)
     except recoverable as exc:
         return Solution(problem, Status.EVALUATION_FAILED, str(exc), z, np.full(problem.n_equations, np.inf), (), cond)
     r, Jr = ev.r, ev.J
+    last_norm = None
     for it in range(opts.max_iterations + 1):
         rs = scale * r
         merit = 0.5 * rs @ rs
+        norm = np.sqrt(2.0 * merit)
+        # Newton converges quadratically near a solution, |r+| ~ C |r|^2: where the C of the last step
+        # predicts convergence at the next point, that point is evaluated with the elements' outputs,
+        # which the solution then needs (a wrong guess costs time only)
+        final_guess = last_norm is not None and last_norm > 0 and problem.converged(r * (norm / last_norm ** 2 * norm),
+                                                                                    opts)
+        last_norm = norm
         if problem.converged(r, opts):
             cond = np.linalg.cond(scale[:, None] * Jr)
             if cond > opts.max_condition:
@@ -518,7 +549,8 @@ def newton(problem: Problem, data: KneeData, z0, options: SolverOptions = Solver
             while alpha >= opts.min_step:
                 zt = z + alpha * dz
                 try:
-                    evt = problem.evaluate(data, zt)
+                    evt = (problem.evaluate(data, zt) if final_guess and alpha == 1.0 and kind == "newton"
+                           else problem.solver_evaluate(data, zt))
                 except recoverable:
                     alpha *= 0.5
                     continue
@@ -537,6 +569,12 @@ def newton(problem: Problem, data: KneeData, z0, options: SolverOptions = Solver
         if not accepted:
             status, message = Status.LINE_SEARCH_FAILED, "no step reduced the residual (line search and LM failed)"
             break
+    if ev.compiled:  # the elements' evaluations at the last point, for the outputs
+        try:
+            ev = problem.evaluate(data, z)
+        except recoverable:  # (z evaluated a moment ago: an element that fails now is inconsistent)
+            raise Knee3dError(f"{problem.name}: the elements failed at the point their compiled kernels evaluated")
+        r = ev.r
     return Solution(problem, status, message, z, r, tuple(log), float(cond), ev)
 
 

@@ -34,7 +34,7 @@ LAYER = {
     "ligaments": 4, "contact": 4, "muscle_curves": 4, "hill": 4, "muscles": 4, "trochlea": 4,
     "patellar_facets": 4, "patellofemoral": 4,
     # the element contract (model and data, the accumulator) and the knee's elements on it
-    "model": 5, "elements": 5,
+    "model": 5, "chain": 5, "elements": 5,
     # problems and their solvers
     "problems": 6, "equilibrium": 6, "isometric": 6,
     "experiments": 7,

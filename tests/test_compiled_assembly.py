@@ -1,0 +1,161 @@
+"""The compiled assembly (knee3d.chain, ``KneeModel.assemble_compiled``): the same sums as the
+elements' methods, in one call, for every element; where a kernel cannot finish, the elements'
+methods evaluate instead; Newton on compiled evaluations finds what it finds on the elements' ones."""
+
+import numpy as np
+import pytest
+
+from knee3d import chain
+from knee3d.elements import Gravity
+from knee3d.equilibrium import SEATED_GRAVITY, PassiveKnee, TibialLoad
+from knee3d.isometric import IsometricKnee, IsometricTask, solve_isometric
+from knee3d.model import KneeModel
+from knee3d.muscle_parameters import load_muscle_set
+from knee3d.parameters import load_parameters
+from knee3d.patellofemoral import load_patellofemoral
+from knee3d.problems import EquilibriumProblem, SolverOptions, newton
+
+FIELDS = ("tau", "dtau_dq", "unit_force", "constraint", "dconstraint_dq", "dconstraint_dmultiplier")
+
+
+@pytest.fixture(scope="module")
+def iknee():
+    return IsometricKnee(load_parameters(), load_muscle_set(), load_patellofemoral())
+
+
+@pytest.fixture(scope="module")
+def solved(iknee):
+    from knee3d.experiments.isometric import isometric_sweep
+    return isometric_sweep(iknee, IsometricTask("extension"), [45.0]).results[0]
+
+
+def _same(a, b, rtol=1e-12):
+    """Every accumulator array equal to ``rtol`` of its largest entry, and at least of 1 (N, N m, N/m:
+    at an equilibrium the generalized forces sum to ~0 from terms of hundreds of newtons). The kernels
+    add in the same order; the only differences are the inner solvers' last bits."""
+    for f in FIELDS:
+        x, y = getattr(a, f), getattr(b, f)
+        if y.size == 0:
+            continue
+        scale = max(np.abs(y).max(), 1.0)
+        assert np.abs(x - y).max() <= rtol * scale, f
+
+
+def _warm_pair(knee, problem, z):
+    """Two data with the same warm starts (those of an evaluation at z)."""
+    d1 = knee.create_data()
+    problem.evaluate(d1, z)
+    d2 = knee.create_data()
+    d2.restore(d1.snapshot())
+    return d1, d2
+
+
+@pytest.mark.parametrize("derivatives", [True, False])
+@pytest.mark.parametrize("shift", [0.0, 1e-3])
+def test_isometric_assembly_equals_the_elements(iknee, solved, derivatives, shift):
+    p = iknee.problem(solved.flexion_rad, solved.state.activation)
+    z = solved.z + shift * np.linspace(-1, 1, 15) * np.r_[np.ones(11) * 1e-2, np.ones(4) * 10]
+    d1, d2 = _warm_pair(iknee, p, solved.z)
+    q, lam = p.q(z), p.multipliers(z)
+    _, acc_c, status = iknee.model.assemble_compiled(d1, q, lam, p.inputs, derivatives)
+    assert status == 0
+    _, acc_p = iknee.model.assemble(d2, q, lam, p.inputs, derivatives)
+    _same(acc_c, acc_p)
+    # the warm starts the two leave behind agree as well
+    s1, s2 = d1.snapshot(), d2.snapshot()
+    for name in s1:
+        if s1[name] is not None:
+            for a, b in zip(s1[name], s2[name]):
+                assert np.allclose(a, b, rtol=1e-10, atol=1e-12), name
+
+
+@pytest.mark.parametrize("gravity", [None, SEATED_GRAVITY])
+def test_passive_assembly_equals_the_elements(gravity):
+    knee = PassiveKnee(load_parameters())
+    m = knee.model
+    q = np.zeros(m.nq)
+    q[m.coordinate("tibia_flexion")] = np.radians(30.0)
+    q[m.coordinate("tibia_proximal")] = -1e-3
+    q[m.coordinate("tibia_anterior")] = 2e-3
+    inputs = {"load": TibialLoad(anterior_force_N=40.0, compression_N=20.0, varus_moment_Nm=2.0,
+                                 internal_moment_Nm=-1.5), "gravity": gravity}
+    d1 = m.create_data()
+    m.assemble(d1, q, None, inputs)
+    d2 = m.create_data()
+    d2.restore(d1.snapshot())
+    lam = np.zeros(len(m.multiplier_names))
+    for derivatives in (True, False):
+        _, acc_c, status = m.assemble_compiled(d1, q, lam, inputs, derivatives)
+        assert status == 0
+        _, acc_p = m.assemble(d2, q, lam, inputs, derivatives)
+        _same(acc_c, acc_p)
+
+
+def test_a_kernel_that_cannot_finish_hands_over_to_the_elements(iknee, solved):
+    """A new data has no warm start for the ellipsoid wraps: the paths' compiled solver leaves them to
+    the restarts, so the kernel reports its element (counted from 1) and commits nothing; the
+    problem's compiled evaluation then equals the elements' evaluation from the same cold start."""
+    p = iknee.problem(solved.flexion_rad, solved.state.activation)
+    q, lam = p.q(solved.z), p.multipliers(solved.z)
+    cold = iknee.create_data()
+    _, _, status = iknee.model.assemble_compiled(cold, q, lam, p.inputs, True)
+    names = [el.name for el in iknee.model.elements]
+    assert status >= 1 and names[status - 1] in ("muscles", "ligaments")
+    ev_c = p.evaluate(iknee.create_data(), solved.z, outputs=False)
+    ev_p = p.evaluate(iknee.create_data(), solved.z)
+    assert not ev_p.compiled
+    assert np.allclose(ev_c.r, ev_p.r, rtol=1e-12, atol=1e-12 * np.abs(ev_p.r).max())
+    assert np.allclose(ev_c.J, ev_p.J, rtol=1e-12, atol=1e-12 * np.abs(ev_p.J).max())
+
+
+def test_newton_on_compiled_evaluations_finds_the_same_solution(iknee, solved, monkeypatch):
+    task = IsometricTask("extension")
+    z0 = solved.z + np.r_[np.full(5, 2e-4), np.zeros(6), np.zeros(4)]
+    a = solve_isometric(iknee, task, solved.flexion_rad, z0, data=iknee.create_data())
+    monkeypatch.setattr(EquilibriumProblem, "solver_evaluate", lambda self, data, z: self.evaluate(data, z))
+    b = solve_isometric(iknee, task, solved.flexion_rad, z0, data=iknee.create_data())
+    assert a.converged and b.converged
+    assert a.iterations == b.iterations
+    assert np.allclose(a.z, b.z, rtol=1e-9, atol=1e-12)
+    assert a.torque_Nm == pytest.approx(b.torque_Nm, rel=1e-9)
+    assert a.state is not None and a.state.muscle_forces.shape == (13,)  # outputs of the last point
+
+
+def test_a_model_with_an_element_without_kernel_is_assembled_by_the_elements():
+    knee = PassiveKnee(load_parameters())
+
+    class Plain(Gravity):
+        kernel = None
+
+    m = KneeModel(knee.kinematics, [*(el for el in knee.model.elements if el.name != "gravity"),
+                                    Plain("gravity", knee.kinematics, "tibia", SEATED_GRAVITY)])
+    assert m.compiled is None
+    p = EquilibriumProblem(m, [n for n in m.coordinate_names if n.startswith("tibia") and n != "tibia_flexion"],
+                           {"tibia_flexion": np.radians(20.0)})
+    sol = newton(p, m.create_data(), np.zeros(p.n_unknowns), SolverOptions())
+    assert sol.converged and not sol.evaluation.compiled
+
+
+def test_generated_assembly_is_named_by_its_kernels():
+    a = chain.source([("knee3d.elements", "pad_kernel")], [(0, 0)])
+    b = chain.source([("knee3d.elements", "pad_kernel"), ("knee3d.elements", "gravity_kernel")], [(0, 0), (1, 0)])
+    assert "k0(p0, x0" in a and "k1(p1, x1, q, bodies, lam, acc, 1, 0" in b
+    assert "return 2" in b and "return 2" not in a
+
+
+def test_another_model_evaluated_with_this_data_uses_its_own_parameters(iknee, solved):
+    """A perturbed copy (stronger muscles) may evaluate with the data of the knee it was copied from
+    (its warm starts): the compiled assembly then reads the copy's constants, not the data's model's."""
+    import dataclasses
+    ms = iknee.muscle_set
+    strong = iknee.with_muscles(dataclasses.replace(ms, muscles=tuple(
+        dataclasses.replace(m, max_isometric_force=1.3 * m.max_isometric_force) for m in ms.muscles)))
+    act = solved.state.activation
+    p, p_strong = iknee.problem(solved.flexion_rad, act), strong.problem(solved.flexion_rad, act)
+    data = iknee.create_data()
+    p.evaluate(data, solved.z, outputs=False)  # binds the kernels to this knee
+    ev_c = p_strong.evaluate(data, solved.z, outputs=False)
+    assert ev_c.compiled
+    ev_p = p_strong.evaluate(data, solved.z)
+    assert np.abs(ev_c.r - ev_p.r).max() <= 1e-9 * np.abs(ev_p.r).max()
+    assert np.abs(ev_c.r - p.evaluate(data, solved.z).r).max() > 1.0  # (1.3 x the muscle forces: not the same knee)
