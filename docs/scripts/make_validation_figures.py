@@ -31,7 +31,8 @@ from knee3d.experiments.passive import laxity, passive_path
 from knee3d.experiments.restraints import restraint_table
 from knee3d.isometric import IsometricKnee, IsometricTask
 from knee3d.muscle_parameters import EXTENSORS, load_muscle_set
-from knee3d.outputs.plots import pyplot, save_figure
+from knee3d.outputs.plots import ANDERSON_2007_BAND, ANDERSON_2007_NOTE, POOLED_LAXITY_NOTE, pyplot, save_figure
+from knee3d.outputs.style import add_source_note, long_name, series_style
 from knee3d.parameters import default_parameter_path, load_parameters
 from knee3d.patellofemoral import load_patellofemoral
 
@@ -123,15 +124,16 @@ def main():
     for ax, t in zip(axs.ravel(), LOADS):
         sel = [x for x in targets if x.test == t]
         ax.errorbar([x.flexion_deg for x in sel], [x.value for x in sel], yerr=[x.spread for x in sel], fmt="s",
-                    color="k", capsize=3, label="cadaver, pooled means (knee3d/data/laxity-data.csv)")
+                    color="k", capsize=3, label="cadaver, pooled means")
         for label, (knee, lax, _, _) in passive.items():
             c, ls = STYLE[label]
             ax.plot(lax_angles, lax[t].displacement, ls, marker="o", ms=3, color=c, label=f"knee3d, {label}")
         ax.set_title(f"{t} laxity, {LOADS[t]:g} {'N' if t in ('anterior', 'posterior') else 'N m'}")
         ax.set_xlabel("flexion (deg)")
-        ax.set_ylabel("mm" if t in ("anterior", "posterior") else "deg")
+        ax.set_ylabel(f"{t} laxity ({'mm' if t in ('anterior', 'posterior') else 'deg'})")
         ax.grid(alpha=0.3)
     axs[0, 0].legend(fontsize=7)
+    add_source_note(fig, POOLED_LAXITY_NOTE)
     fig.suptitle("Laxity against the pooled cadaver data (fitted: all but external rotation for 12 bundles; "
                  "all six for 13)", fontsize=10)
     save_figure(fig, OUT / "validation-laxity.png")
@@ -166,7 +168,7 @@ def main():
         ax.set_title(f"share of the {t} load ({LOADS[t]:g} {'N' if t in ('anterior', 'posterior') else 'N m'}) "
                      "resisted; dashed: 13 bundles", fontsize=9)
         ax.set_xlabel("flexion (deg)")
-        ax.set_ylabel("% of the applied load")
+        ax.set_ylabel("share of the applied load (%)")
         ax.set_xlim(-2, 100)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=6, ncol=2)
@@ -207,10 +209,12 @@ def main():
             T = np.array([r.state.ligaments.tensions if r.converged else np.full(len(names), np.nan)
                           for r in lax[t].loaded])
             for m, mk in zip(members, ("o", "^")):
-                ax.plot(lax_angles, T[:, names.index(m)], ls, marker=mk, ms=4, color=c, label=f"{m}, {label}")
+                ax.plot(lax_angles, T[:, names.index(m)], ls, marker=mk, ms=4, color=c,
+                        label=f"{long_name(m)}, {label}")
             ax.plot(lax_angles, T[:, [names.index(m) for m in members]].sum(axis=1), ls, lw=2.5, color=c,
                     label=f"{'ACL' if t == 'anterior' else 'PCL'} total, {label}")
-        style(ax, f"cruciate forces under a {LOADS[t]:g} N {t} drawer (+20 N preload)", ylabel="N", legend=6, ncol=2)
+        style(ax, f"cruciate forces under a {LOADS[t]:g} N {t} drawer (+20 N preload)", ylabel="bundle force (N)",
+              legend=6, ncol=1)
     save_figure(fig, OUT / "validation-cruciates.png")
     knee, lax, _, _ = passive["12 bundles (default)"]
     names = knee.ligaments.names
@@ -237,7 +241,7 @@ def main():
     x, y = xy(rows_of("tibial-kinematics.csv", "tibial_adduction", "passive flexion path"))
     axs[2].plot(x, y, "k--", label="Walker et al. 1988")
     for ax, t in zip(axs, ("internal rotation (deg)", "AP translation of the tibial origin (mm)", "adduction (deg)")):
-        style(ax, f"passive path: {t}")
+        style(ax, f"passive path: {t.split(' (')[0]}", ylabel=t)
     save_figure(fig, OUT / "validation-passive-path.png")
     for label, tag in (("12 bundles (default)", ""), ("13 bundles (+PFL)", "_13")):
         q = np.array([r.q for r in passive[label][3].results])
@@ -250,9 +254,9 @@ def main():
     for ax, (label, (knee, _, _, path)) in zip(axs, passive.items()):
         e = np.array([r.state.ligaments.strains for r in path.results])
         for i, n in enumerate(knee.ligaments.names):
-            ax.plot(path_angles, 100 * e[:, i], label=n)
+            ax.plot(path_angles, 100 * e[:, i], **series_style(n).kwargs())
         ax.axhline(0, color="k", lw=0.8)
-        style(ax, f"bundle strain along the passive path, {label}", ylabel="strain (%)", ncol=3)
+        style(ax, f"bundle strain along the passive path, {label}", ylabel="strain (%)", legend=6, ncol=2)
     save_figure(fig, OUT / "validation-strains.png")
     for label, (knee, _, _, path) in passive.items():
         e = np.array([r.state.ligaments.strains for r in path.results])
@@ -305,7 +309,7 @@ def main():
     axs[0].set_title("patellar-ligament / quadriceps force")
     axs[1].set_title("patellofemoral contact force / quadriceps force")
     for ax in axs:
-        style(ax)
+        style(ax, ylabel="force ratio (dimensionless)")
     save_figure(fig, OUT / "validation-patellofemoral.png")
     for pf_label, tag in (("curved facets", "CURVED"), ("flat facets (Kim)", "FLAT")):
         Q, PL, PF, *_ = ext_arrays(iso[pf_label]["extension"])
@@ -334,7 +338,7 @@ def main():
             if len(x):
                 ax.plot(x, y, mk, ms=5, label=f"in vivo dynamic MRI, {cond} (OpenSim JAM)")
     for ax, t in zip(axs, ("patellar flexion (deg)", "patellar lateral tilt (deg)", "patellar lateral shift (mm)")):
-        style(ax, t, xlabel="knee flexion (deg)", legend=6)
+        style(ax, t.split(" (")[0], xlabel="knee flexion (deg)", ylabel=t, legend=6)
     save_figure(fig, OUT / "validation-patellar-kinematics.png")
 
     fig, axs = plt.subplots(1, 3, figsize=(15, 4.3))
@@ -355,10 +359,11 @@ def main():
     for r in rows_of("tibiofemoral-load-split.csv", "medial_share_of_tf_load_min"):
         axs[2].axhspan(float(r["value"]), 80.0, color="0.85", label="60-80 % medial (review, static/dynamic loads)")
     axs[0].set_title("tibial internal rotation under quadriceps load")
-    axs[1].set_title("tibial AP translation (mm) under quadriceps load")
-    axs[2].set_title("medial share of the tibiofemoral force (%)")
-    for ax in axs:
-        style(ax, legend=6)
+    axs[1].set_title("tibial AP translation under quadriceps load")
+    axs[2].set_title("medial share of the tibiofemoral force")
+    for ax, ylabel in zip(axs, ("internal rotation (deg)", "anterior translation of the tibial origin (mm)",
+                                "medial share (% of the tibiofemoral force)")):
+        style(ax, ylabel=ylabel, legend=6)
     save_figure(fig, OUT / "validation-tibial-loaded.png")
     *_, ir, ap = ext_arrays(iso["curved facets"]["extension"])
     numbers["IR_EXT0"], numbers["IR_EXT90"] = f"{ir[0]:+.1f}", f"{ir[-1]:+.1f}"
@@ -377,11 +382,13 @@ def main():
     for ax, task in zip(axs, ("extension", "flexion")):
         t = tq[task]
         ax.fill_between(t["flexion_deg"], t["mean"] - t["sd"], t["mean"] + t["sd"], color="0.85",
-                        label="human mean +- SD (Anderson et al. 2007)")
+                        label=ANDERSON_2007_BAND)
+        ax.plot(t["flexion_deg"], t["mean"], "k--", lw=1, label="its mean")
         for pf_label, sw in iso.items():
             c, ls = STYLE[pf_label]
             ax.plot(iso_angles, [r.torque_Nm for r in sw[task].results], ls, color=c, label=f"knee3d, {pf_label}")
-        style(ax, f"maximum isometric {task}", ylabel="N m")
+        style(ax, f"maximum isometric {task}", ylabel=f"knee {task} torque (N m)")
+    add_source_note(fig, ANDERSON_2007_NOTE)
     save_figure(fig, OUT / "validation-torque.png")
 
     for k, v in numbers.items():

@@ -241,7 +241,8 @@ def default_torque_targets_path():
 
 def load_torque_targets(path=None) -> dict:
     """Human maximum isometric torque (Anderson, Madigan & Nussbaum 2007 fit, 68 kg, 1.77 m):
-    ``{"extension": {"flexion_deg", "mean", "sd"}, "flexion": {...}}`` (N m)."""
+    ``{"extension": {"flexion_deg", "mean", "sd", "source"}, "flexion": {...}}``: angles (deg), mean and
+    SD (N m), and ``source``, the Path of the file read (figures name the data by it)."""
     import csv
     from pathlib import Path
 
@@ -262,7 +263,7 @@ def load_torque_targets(path=None) -> dict:
             sd = np.array([float(r[f"{task}_sd_Nm"]) for r in rows])
             if np.any(~np.isfinite(mean)) or np.any(sd <= 0):
                 raise ValueError
-            out[task] = {"flexion_deg": f, "mean": mean, "sd": sd}
+            out[task] = {"flexion_deg": f, "mean": mean, "sd": sd, "source": path}
     except ValueError:
         raise Knee3dError(f"{path}: torque targets must be finite numbers with positive SD") from None
     return out

@@ -29,8 +29,15 @@ def short_label(name: str) -> str:
 
 
 def _unit(output: str) -> str:
+    """The unit of an output named by its column (``max(lig_aAC_N)`` -> "N"); "" for a dimensionless
+    one (strain, ratio) or one of unknown unit."""
     m = re.search(r"_(N|Nm|mm|deg|mm2|strain|ratio)\b", output)
     return {"N": "N", "Nm": "N m", "mm": "mm", "deg": "deg", "mm2": "mm^2"}.get(m.group(1), "") if m else ""
+
+
+def _unit_label(output: str) -> str:
+    """The unit of an output as an axis label shows it: "N", ..., or "dimensionless"."""
+    return _unit(output) or "dimensionless"
 
 
 def _by_output(rows):
@@ -96,8 +103,8 @@ def plot_morris(rows, stem):
         u = _unit(name)
         ax.set_xlim(0, top)
         ax.set_ylim(0, top)
-        ax.set_xlabel(f"mu* ({u} per unit range)" if u else "mu* (per unit range)")
-        ax.set_ylabel(f"sigma ({u})" if u else "sigma")
+        ax.set_xlabel(f"mu* ({u} per unit parameter range)" if u else "mu* (per unit parameter range)")
+        ax.set_ylabel(f"sigma ({_unit_label(name)})")
         ax.set_title(f"Morris: {name}  (r = {rs[0]['groups_used']})", fontsize=10)
         ax.legend(fontsize=7, loc="upper left")
         ax.grid(alpha=0.3)
@@ -116,7 +123,8 @@ def plot_sobol(rows, stem):
         ax.barh(y + 0.2, st[order], 0.4, xerr=stc, color="C1", label="total ST", error_kw={"lw": 0.8})
         ax.barh(y - 0.2, s1, 0.4, xerr=s1c, color="C0", label="first order S1", error_kw={"lw": 0.8})
         ax.set_yticks(y, [short_label(rs[j]["parameter"]) for j in order], fontsize=7)
-        ax.set_xlabel("fraction of output variance")
+        ax.set_xlabel("fraction of output variance (dimensionless)")
+        ax.set_ylabel("parameter")
         ax.set_title(f"Sobol: {name}  (N = {rs[0]['groups_used']})", fontsize=10)
         ax.axvline(0, color="k", lw=0.6)
         ax.legend(fontsize=7, loc="lower right")
@@ -134,10 +142,10 @@ def plot_tornado(rows, stem):
     each parameter's range instead (said on the axis)."""
     def draw(ax, name, rs):
         e = np.array([r["elasticity"] for r in rs], float)
-        label = "elasticity  (dy/y) / (dp/p)"
+        label = "elasticity (dy/y) / (dp/p) (dimensionless)"
         if not np.any(np.isfinite(e)):
             e = np.array([r["range_effect"] for r in rs], float)
-            label = (f"change over the parameter's range ({_unit(name) or 'output unit'}), linearized:\n"
+            label = (f"change over the parameter's range ({_unit_label(name)}), linearized:\n"
                      "the output is 0 at the nominal point")
         order = np.argsort(-np.abs(np.nan_to_num(e)))[:TOP][::-1]
         y = np.arange(len(order))
@@ -150,6 +158,7 @@ def plot_tornado(rows, stem):
         if any(neg):
             label += "\n(p0<0: a negative nominal value flips the sign against dy/dp)"
         ax.set_xlabel(label, fontsize=8)
+        ax.set_ylabel("parameter")
         y0 = rs[0]["nominal_output"]
         ax.set_title(f"local: {name} = {y0:.4g} {_unit(name)}".rstrip(), fontsize=10)
         ax.grid(alpha=0.3, axis="x")
