@@ -383,7 +383,7 @@ def main():
         t = tq[task]
         ax.fill_between(t["flexion_deg"], t["mean"] - t["sd"], t["mean"] + t["sd"], color="0.85",
                         label=ANDERSON_2007_BAND)
-        ax.plot(t["flexion_deg"], t["mean"], "k--", lw=1, label="its mean")
+        ax.plot(t["flexion_deg"], t["mean"], "k--", lw=1, label="human data: mean")
         for pf_label, sw in iso.items():
             c, ls = STYLE[pf_label]
             ax.plot(iso_angles, [r.torque_Nm for r in sw[task].results], ls, color=c, label=f"knee3d, {pf_label}")

@@ -19,7 +19,7 @@ from .style import OMIT_BELOW_N, add_omitted_note, add_source_note, series_style
 ANDERSON_2007_NOTE = ("human data: Anderson, Madigan & Nussbaum 2007 (J Biomech 40:3105) parametric fit of "
                       "maximum voluntary isometric torque, men 18-25 y, scaled to 68 kg and 1.77 m; "
                       "band: +-1 SD of the fit's peak-torque coefficient C1 (other coefficients at their means)")
-ANDERSON_2007_BAND = "Anderson 2007 fit, +-1 SD of C1"
+ANDERSON_2007_BAND = "human data: Anderson 2007 fit, +-1 SD of its C1"
 # The packaged laxity data (knee3d/data/laxity-data.csv, pooled rows): what the points and bars are.
 POOLED_LAXITY_NOTE = ("cadaver data: unweighted means of the study means compiled by Schmitz & Piovesan 2016 "
                       "(IEEE Trans Biomed Eng 63:2056); bars: half the between-study range (at least 1 mm or 2 deg)")
@@ -216,7 +216,7 @@ def _human_band(ax, t) -> str:
     """Draw the torque targets' mean and +-1 SD band; returns their source note."""
     band, note = torque_data_note(t)
     ax.fill_between(t["flexion_deg"], t["mean"] - t["sd"], t["mean"] + t["sd"], color="0.85", label=band)
-    ax.plot(t["flexion_deg"], t["mean"], "k--", lw=1, label="its mean")
+    ax.plot(t["flexion_deg"], t["mean"], "k--", lw=1, label="human data: mean")
     return note
 
 

@@ -135,8 +135,11 @@ def add_omitted_note(ax, names, threshold_N: float = OMIT_BELOW_N):
 
 
 def add_source_note(fig, text: str):
-    """Write the data source(s) of a figure along its bottom edge; returns the Text artist."""
-    return fig.text(0.005, 0.005, text, fontsize=7, color="0.25", ha="left", va="bottom", gid="source-note")
+    """Write the data source(s) of a figure along its bottom edge, wrapped to the figure's width;
+    returns the Text artist."""
+    width = max(40, int(17 * fig.get_figwidth()))  # characters of 7-pt text per line
+    lines = "\n".join(_wrap(part, width) for part in text.split("\n"))
+    return fig.text(0.005, 0.005, lines, fontsize=7, color="0.25", ha="left", va="bottom", gid="source-note")
 
 
 def _wrap(text, n):
