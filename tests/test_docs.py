@@ -18,7 +18,8 @@ TOP = ("docs/", "knee3d/", "tests/", "benchmarks/")
 # specification and notes kept beside the repository
 OUTSIDE = re.compile(r"\.\./shared|/work/|\bDESIGN\b|STYLE\.md|knee-parameters\.(md|json)")
 # a page describes the model as it is; its history lives in git
-DIARY = re.compile(r"\b[Ii]ssue \d+|before this rule|earlier versions|the previous calibration|\bthe old\b")
+DIARY = re.compile(r"\b[Ii]ssue \d+|before this rule|earlier versions|the previous calibration|\bthe old\b|\bthe brief\b"
+                   r"|[Rr]esearch notes|\bmy (choice|inference)\b")
 
 
 def _rel(page):
