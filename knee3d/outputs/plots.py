@@ -111,7 +111,8 @@ def laxity_figure(result, targets=None, names=None):
     ax2.set_xlabel("flexion (deg)")
     ax2.set_ylabel("bundle force (N)")
     ax2.set_title("ligament forces under the load")
-    ax2.legend(fontsize=6.5, ncol=2)
+    if ax2.get_legend_handles_labels()[0]:
+        ax2.legend(fontsize=6.5, ncol=2)
     ax2.grid(alpha=0.3)
     return fig
 

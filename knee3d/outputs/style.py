@@ -62,14 +62,13 @@ CONTACT_LABELS = {
 }
 
 # tab20: the ten strong colours, then their ten light partners
-_TAB20 = ("#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2", "#7f7f7f",
+COLOURS = ("#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2", "#7f7f7f",
           "#bcbd22", "#17becf", "#aec7e8", "#ffbb78", "#98df8a", "#ff9896", "#c5b0d5", "#c49c94",
           "#f7b6d2", "#c7c7c7", "#dbdb8d", "#9edae5")
-COLOURS = _TAB20[:10] + _TAB20[10:]
 FAMILY_LINESTYLE = {"bundle": "-", "muscle": "--", "contact": "-."}
 _FAMILIES = {"bundle": BUNDLE_LABELS, "muscle": MUSCLE_LABELS, "contact": CONTACT_LABELS}
 
-# Thresholds below which a force series is left out of a figure and named in its note instead.
+# The force below which a series is left out of a figure and named in its note instead (N).
 OMIT_BELOW_N = 1.0
 
 
