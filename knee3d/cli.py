@@ -44,10 +44,11 @@ def cmd_passive(args) -> int:
 
 def cmd_laxity(args) -> int:
     from .experiments.calibration import load_laxity_targets
-    from .experiments.passive import check_flexion_angles, laxity
+    from .experiments.passive import check_flexion_angles, check_laxity_load, laxity
     from .outputs.plots import plot_laxity
     from .outputs.tables import state_columns, write_csv
     angles = check_flexion_angles(parse_angles(args.flexion))
+    check_laxity_load(args.test, args.load)  # before the unloaded path's solves
     conditions = passive_conditions(args)
     knee = passive_knee(args)
     out = Path(args.out)
@@ -204,7 +205,7 @@ def cmd_lump_ligaments(args) -> int:
 
 def _summary(converged, angles, paths, tables=None) -> int:
     """Print what was written and how many angles converged; warn (stderr) about the rows of
-    ``tables`` ({name: rows}) outside a law's validity range (their ``validity`` column)."""
+    ``tables`` ({name: rows}) outside a law's validity range (their ``validity_reasons`` column)."""
     from .experiments.validity import validity_summary
     n_ok = int(np.sum(converged))
     for p in paths:
@@ -212,7 +213,7 @@ def _summary(converged, angles, paths, tables=None) -> int:
     print(f"{n_ok} of {len(angles)} angles converged")
     for name, rows in (tables or {}).items():
         for line in validity_summary(rows):
-            print(f"warning: {name}: {line} (see the validity column)", file=sys.stderr)
+            print(f"warning: {name}: {line} (see the validity_reasons column)", file=sys.stderr)
     if n_ok < len(angles):
         bad = [f"{a:g}" for a, c in zip(angles, converged) if not c]
         print(f"not converged at {', '.join(bad)} deg (see the converged/status columns)", file=sys.stderr)

@@ -35,6 +35,7 @@ from .elements import Gravity, PathBundles, TibialRigLoad
 from .elements import TibiofemoralContact as TibiofemoralContactElement
 from .errors import ContactError, EquilibriumNotConverged
 from .kinematics import FLEXION, NQ, KneeKinematics, KinematicState
+from .limits import TIBIAL_LOAD_LIMITS, check_flexion_rad, check_load_value, passive_validity
 from .ligaments import LigamentSet, LigamentState
 from .model import DefaultData, KneeData, KneeModel
 from .parameters import KneeParameters
@@ -59,12 +60,19 @@ class TibialLoad:
     compression_N: along the tibial long axis, pushing the tibia into the femur.
     varus_moment_Nm: about the floating axis, positive = varus (adduction), negative = valgus.
     internal_moment_Nm: about the tibial long axis, positive = internal rotation.
+
+    A component beyond what any knee carries (``knee3d.limits.TIBIAL_LOAD_LIMITS``: 2000 N, 20 kN,
+    100 N m, 50 N m) is refused with a :class:`~knee3d.errors.Knee3dError` naming it and the limit.
     """
 
     anterior_force_N: float = 0.0
     compression_N: float = 0.0
     varus_moment_Nm: float = 0.0
     internal_moment_Nm: float = 0.0
+
+    def __post_init__(self):
+        for f in TIBIAL_LOAD_LIMITS:
+            check_load_value(f, getattr(self, f), f"TibialLoad.{f}")
 
     def scaled(self, s: float) -> "TibialLoad":
         return TibialLoad(s * self.anterior_force_N, s * self.compression_N,
@@ -92,6 +100,12 @@ class KneeState:
 
 @dataclass(frozen=True)
 class EquilibriumResult:
+    """One passive solve. ``converged``: the equations hold to tolerance; ``valid``: converged and no
+    ``validity_reasons`` (short strings: a contact layer past half its depth, a ligament strain past
+    failure, a tibial pose or a load beyond the model's range; ``knee3d.limits``). Angles in radians, the
+    pose ``q`` in the model's coordinates (m, rad); named, tabulated values (degrees and millimetres) come
+    from :func:`knee3d.solve` or ``knee3d.experiments.columns.state_columns``."""
+
     flexion_rad: float
     q: np.ndarray
     converged: bool
@@ -106,6 +120,12 @@ class EquilibriumResult:
     log: tuple = field(default=(), repr=False)
     state: KneeState | None = field(default=None, repr=False)
     load: TibialLoad = TibialLoad()
+    validity_reasons: tuple = ()
+
+    @property
+    def valid(self) -> bool:
+        """True when the solve converged and no validity reason applies."""
+        return bool(self.converged and not self.validity_reasons)
 
     @property
     def z(self) -> np.ndarray:
@@ -201,8 +221,12 @@ def solve_equilibrium(knee: PassiveKnee, flexion_rad: float, load: TibialLoad = 
     ``x0``: start for the five free coordinates (a warm start from a neighbouring solution);
     by default the tibia is seated on the femur at this angle. ``data``: the warm starts to use
     (default: ``knee.default_data()``, this thread's). ``strict=True`` raises
-    :class:`EquilibriumNotConverged` instead of returning a non-converged result.
+    :class:`EquilibriumNotConverged` instead of returning a non-converged result. ``flexion_rad``
+    outside 0-120 deg (0-2.09 rad) is refused before any work (:class:`~knee3d.errors.Knee3dError`).
+    Returns an :class:`EquilibriumResult` (``converged``, ``valid`` and ``validity_reasons`` say how far to
+    trust it).
     """
+    flexion_rad = check_flexion_rad(flexion_rad, "passive")
     data = knee.default_data() if data is None else data
     problem = knee.problem(flexion_rad, load, gravity)
     if x0 is None:
@@ -232,7 +256,8 @@ def equilibrium_result(knee: PassiveKnee, sol, flexion_rad: float, load: TibialL
         flexion_rad=float(flexion_rad), q=knee.q_from_free(sol.z, flexion_rad), converged=sol.converged,
         status=sol.status, message=message, iterations=sol.iterations, residual=r.copy(),
         residual_norm=sol.residual_norm(), force_residual_N=f_res, moment_residual_Nm=m_res,
-        jacobian_condition=sol.condition, log=sol.log, state=state, load=load)
+        jacobian_condition=sol.condition, log=sol.log, state=state, load=load,
+        validity_reasons=tuple(passive_validity(knee, state, load=load)))
     if strict and not result.converged:
         raise EquilibriumNotConverged(f"equilibrium at {np.degrees(flexion_rad):.2f} deg flexion: {result.message}",
                                       result)
@@ -254,6 +279,7 @@ def solve_with_continuation(knee: PassiveKnee, flexion_rad: float, load: TibialL
     with ``LOAD_CONTINUATION``). Returns the final solve (which says whether it converged; a
     failure names the load fraction reached).
     """
+    flexion_rad = check_flexion_rad(flexion_rad, "passive")
     data = knee.default_data() if data is None else data
     res = solve_equilibrium(knee, flexion_rad, load, x0, gravity, options, data=data)
     if res.converged or load == TibialLoad():

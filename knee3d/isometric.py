@@ -43,6 +43,7 @@ from .elements import TibiofemoralContact as TibiofemoralContactElement
 from .equilibrium import SEATED_GRAVITY, PassiveKnee
 from .errors import ContactError, Knee3dError, WrapError
 from .kinematics import FLEXION, NQ
+from .limits import check_flexion_rad, isometric_validity
 from .ligaments import LigamentSet
 from .model import Accumulator, DefaultData, KneeData, KneeModel
 from .muscle_parameters import EXTENSORS, FLEXORS  # noqa: F401  (re-exported)
@@ -95,6 +96,9 @@ class IsometricState:
     hill: object
     pf_force: np.ndarray  # (2,)
     patellar_ligament_N: float
+    # the pad's force P along ``pad_direction`` (perpendicular to the shank, the tibia's anterior sense):
+    # P > 0 pushes the shank anteriorly. The tables' (and knee3d.solve's) pad_force_N is -s P, the pad's
+    # push against the contraction (s = +1 extension, -1 flexion), so positive in both tasks.
     pad_force_N: float
     pad_point: np.ndarray
     pad_direction: np.ndarray
@@ -127,6 +131,20 @@ class IsometricResult:
     log: tuple = field(default=(), repr=False)
     state: IsometricState | None = field(default=None, repr=False)
     patella_unloaded: bool = False
+    # the reasons this state is outside the model's range (knee3d.limits: contact depth, strains, tibial
+    # pose, agonists off their active range)
+    validity_reasons: tuple = ()
+
+    @property
+    def valid(self) -> bool:
+        """True when the solve converged and no validity reason applies."""
+        return bool(self.converged and not self.validity_reasons)
+
+    @property
+    def pad_force_N(self) -> float:
+        """The pad's push against the contraction (N, positive in both tasks; as the tables):
+        -s P with P the state's pad force along the shank's anterior direction (NaN without a state)."""
+        return float(-self.task.sign * self.state.pad_force_N) if self.state is not None else float("nan")
 
 
 class IsometricKnee(DefaultData):
@@ -410,7 +428,7 @@ def isometric_result(knee: IsometricKnee, task: IsometricTask, flexion_rad: floa
         patella_moment_residual_Nm=float(np.abs(r[9:12]).max()),
         gap_residual_m=float(np.abs(r[12:14]).max() / KAPPA_GAP), length_residual_m=float(abs(r[14]) / KAPPA_LENGTH),
         jacobian_condition=float(condition), torque_Nm=torque, log=tuple(log), state=state,
-        patella_unloaded=patella_unloaded)
+        patella_unloaded=patella_unloaded, validity_reasons=tuple(isometric_validity(knee, state)))
 
 
 def failed_result(knee: IsometricKnee, task: IsometricTask, flexion_rad: float, z, message: str,
@@ -429,7 +447,9 @@ def solve_isometric(knee: IsometricKnee, task: IsometricTask, flexion_rad: float
     pad are solved with the patella at a pose where every patellar force is exactly zero
     (:meth:`IsometricKnee.unloaded_problem`), and the result says ``patella_unloaded=True``.
     ``data``: the warm starts to use (default: ``knee.default_data()``, this thread's).
+    ``flexion_rad`` outside 0-100 deg (0-1.75 rad) is refused before any work.
     """
+    flexion_rad = check_flexion_rad(flexion_rad, "isometric")
     data = knee.default_data() if data is None else data
     z0 = np.asarray(z0, float)
     if activation is None:

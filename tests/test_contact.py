@@ -295,11 +295,15 @@ def test_crushed_layer_raises_contact_error_naming_the_compartment(knee_linear, 
         knee_blankevoort.contact.evaluate(knee_blankevoort.kinematics.compute(q).tibia)
 
 
-def test_newton_never_accepts_a_crushed_layer(knee_blankevoort):
+def test_newton_never_accepts_a_crushed_layer(params):
     """A compression beyond what the layers can carry (F -> 2 pi K h sqrt(R1 R2) as delta -> h):
     no equilibrium; the line search rejects the trial points past delta = h (counted here) and the
-    solve ends unconverged at an uncrushed state without raising."""
-    k = knee_blankevoort
+    solve ends unconverged at an uncrushed state without raising. (Layers 5x softer than the default
+    knee's, so that the load stays below the 20 kN that TibialLoad refuses as beyond any knee.)"""
+    soft = _with_law(params, "blankevoort1991")
+    soft = dataclasses.replace(soft, contact={c: dataclasses.replace(v, youngs_modulus=v.youngs_modulus / 5)
+                                              for c, v in soft.contact.items()})
+    k = PassiveKnee(soft)
     c = solve_equilibrium(k, 0.5, TibialLoad(compression_N=20.0)).state.contact
     capacity = 2 * np.pi * k.contact.aggregate_modulus * k.contact.layer_thickness * np.sqrt(c.radii.prod(axis=1))
     evaluate, rejected = k.contact.evaluate, []

@@ -25,8 +25,8 @@ LAYER = {
     "errors": 0,
     # reading and checking the TOML data files (one validator for every loader)
     "toml_io": 1,
-    # parameters: frozen dataclasses loaded from TOML
-    "path_parameters": 2, "parameters": 2, "muscle_parameters": 2, "strand_parameters": 2,
+    # parameters: frozen dataclasses loaded from TOML; the model's range (angles, loads, validity limits)
+    "path_parameters": 2, "parameters": 2, "muscle_parameters": 2, "strand_parameters": 2, "limits": 2,
     # geometry and kinematics
     "surfaces": 3, "kinematics": 3, "workspace": 3, "banded": 3, "path_segments": 3, "wrap_cylinder": 3,
     "wrap_ellipsoid": 3, "paths": 3,

@@ -14,7 +14,9 @@ from knee3d.experiments.validity import LIMITS, passive_validity, validity_summa
 
 def test_a_normal_passive_state_is_valid(knee):
     res = solve_equilibrium(knee, np.radians(30), TibialLoad(compression_N=20))
-    assert res.converged and state_columns(knee, res)["validity"] == "ok"
+    row = state_columns(knee, res)
+    assert res.converged and res.valid and res.validity_reasons == ()
+    assert row["valid"] is True and row["validity_reasons"] == ""
 
 
 def test_a_crushing_load_is_flagged_though_it_converges(knee):
@@ -29,7 +31,8 @@ def test_a_crushing_load_is_flagged_though_it_converges(knee):
     assert [f for f in flags if "depth_ratio" in f] == [
         f"tf_{s}_depth_ratio {r:.2f} > 0.5" for s, r in zip(("medial", "lateral"), depth) if r > 0.5]
     row = state_columns(knee, res)
-    assert row["validity"] != "ok" and "depth_ratio" in row["validity"]
+    assert row["valid"] is False and "depth_ratio" in row["validity_reasons"]
+    assert not res.valid and any("depth_ratio" in r for r in res.validity_reasons)
     assert "tf_" in validity_summary([row])[0]
 
 
@@ -58,7 +61,7 @@ def test_an_agonist_off_its_active_range_is_flagged():
     res = isometric_sweep(knee, IsometricTask("extension"), [0.0], start_deg=30.0).results[0]
     assert res.converged
     row = isometric_columns(knee, res)
-    assert "mus_VLAT active force-length" in row["validity"]
+    assert "mus_VLAT active force-length" in row["validity_reasons"] and not res.valid
     i = knee.muscle_names.index("VLAT")
     ln = res.state.hill.normalized_fiber_length[i]
     assert ln < 0.4441  # below the Millard active range (0.4441 l0): no active force

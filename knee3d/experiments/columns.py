@@ -7,7 +7,8 @@ from __future__ import annotations
 import numpy as np
 
 from ..equilibrium import EquilibriumResult, PassiveKnee
-from .validity import isometric_validity, passive_validity, validity_text
+from ..limits import clinical_tibial_pose
+from .validity import validity_text
 
 
 def tibial_pose_columns(result: EquilibriumResult) -> dict:
@@ -16,16 +17,13 @@ def tibial_pose_columns(result: EquilibriumResult) -> dict:
     ap: along the floating axis Rz(-phi) x_F (anterior +); pd: along Rz(-phi) y_F (proximal +);
     ml: along z_F (lateral +). Equal to the Grood & Suntay components at zero adduction.
     """
-    q = result.q
-    phi = q[3]
-    c, s = np.cos(phi), np.sin(phi)
-    t = q[:3]
+    p = clinical_tibial_pose(result.q)
     return {
-        "tibia_ap_mm": 1e3 * (c * t[0] - s * t[1]),
-        "tibia_pd_mm": 1e3 * (s * t[0] + c * t[1]),
-        "tibia_ml_mm": 1e3 * t[2],
-        "tibia_adduction_deg": np.degrees(q[4]),
-        "tibia_internal_rotation_deg": np.degrees(q[5]),
+        "tibia_ap_mm": 1e3 * p["ap"],
+        "tibia_pd_mm": 1e3 * p["pd"],
+        "tibia_ml_mm": 1e3 * p["ml"],
+        "tibia_adduction_deg": np.degrees(p["adduction"]),
+        "tibia_internal_rotation_deg": np.degrees(p["internal_rotation"]),
     }
 
 
@@ -47,6 +45,7 @@ def _convergence_columns(result) -> dict:
     return {
         "flexion_deg": np.degrees(result.flexion_rad),
         "converged": bool(result.converged),
+        "valid": bool(result.valid),
         "status": result.status,
         "iterations": result.iterations,
         "residual_norm": result.residual_norm,
@@ -73,29 +72,50 @@ def state_columns(knee: PassiveKnee, result: EquilibriumResult) -> dict:
         for n in names:
             row[f"lig_{n}_N"] = np.nan
             row[f"lig_{n}_strain"] = np.nan
+        row["validity_reasons"] = validity_text(result.validity_reasons)
         return row
     row.update(element_columns(knee.model, {"ligaments": st.ligaments, "tibiofemoral_contact": st.contact}))
     row["flexion_moment_Nm"] = result.flexion_moment_Nm
-    row["validity"] = validity_text(passive_validity(knee, st))
+    row["validity_reasons"] = validity_text(result.validity_reasons)
+    return row
+
+
+def laxity_columns(knee: PassiveKnee, flexion_deg: float, load: float, displacement: float,
+                   loaded: EquilibriumResult, unloaded: EquilibriumResult) -> dict:
+    """One row of a laxity table: the angle (deg), the load magnitude (N or N m), the displacement from
+    the unloaded pose (mm or deg, positive along the load), then the loaded state's columns
+    (:func:`state_columns`; ``converged`` only when both solves converged) and the unloaded solve's
+    residual norm."""
+    row = {"flexion_deg": float(flexion_deg), "load": float(load), "displacement": float(displacement)}
+    row["converged"] = bool(loaded.converged and unloaded.converged)
+    for k, v in state_columns(knee, loaded).items():
+        if k not in ("flexion_deg", "converged"):
+            row[k] = v
+    row["valid"] = bool(row["converged"] and loaded.valid)
+    row["unloaded_residual_norm"] = unloaded.residual_norm
     return row
 
 
 def isometric_columns(knee, result) -> dict:
-    """One row of an isometric sweep table (names as in the issue tracker and docs/isometric.md)."""
+    """One row of an isometric sweep table (names as in docs/isometric.md). ``pad_force_N`` is the pad's
+    push against the contraction, -s P (positive in both tasks; ``IsometricResult.pad_force_N``).
+    ``mus_<name>_flexion_moment_arm_mm`` is -dL/dphi with the patella held: 0 for the quadriceps, which
+    insert on the patella (their moment reaches the tibia through the patellar ligament)."""
     row = _convergence_columns(result)
     row["torque_Nm"] = result.torque_Nm
     st = result.state
-    row["pad_force_N"] = (-result.task.sign * st.pad_force_N) if st is not None else np.nan
+    row["pad_force_N"] = result.pad_force_N
     row.update(tibial_pose_columns(result))
     for k in ("tibia_force_residual_N", "tibia_moment_residual_Nm", "patella_force_residual_N",
               "patella_moment_residual_Nm", "gap_residual_m", "length_residual_m"):
         row[k] = getattr(result, k)
     if st is None:
+        row["validity_reasons"] = validity_text(result.validity_reasons)
         return row
     row.update(element_columns(knee.model, st.evaluations))
     q = result.q
     for i, name in enumerate(("x", "y", "z")):
         row[f"patella_{name}_mm"] = 1e3 * q[6 + i]
     row.update(patellar_pose_columns(q))
-    row["validity"] = validity_text(isometric_validity(knee, st))
+    row["validity_reasons"] = validity_text(result.validity_reasons)
     return row

@@ -24,11 +24,11 @@ import numpy as np
 from ..equilibrium import (FREE, SEATED_GRAVITY, EquilibriumResult, PassiveKnee, SolverOptions, TibialLoad,
                            solve_equilibrium, solve_with_continuation)
 from ..errors import Knee3dError
+from ..limits import FLEXION_RANGE_DEG, TIBIAL_LOAD_LIMITS, check_flexion_deg, check_load_value
 from ..model import KneeData
 from ..problems import ContinuationRules, continuation
 
-MIN_FLEXION_DEG = 0.0
-MAX_FLEXION_DEG = 120.0
+MIN_FLEXION_DEG, MAX_FLEXION_DEG = FLEXION_RANGE_DEG["passive"]
 
 
 @dataclass(frozen=True)
@@ -58,6 +58,11 @@ class PassiveConditions:
     preload_N: float = 20.0
     gravity: bool = False
 
+    def __post_init__(self):
+        p = check_load_value("compression_N", self.preload_N, "preload")
+        if p < 0:
+            raise Knee3dError(f"preload must be a compressive force >= 0 N, got {p:g}")
+
     @property
     def gravity_vector(self):
         return SEATED_GRAVITY if self.gravity else None
@@ -67,16 +72,30 @@ class PassiveConditions:
 
 
 def check_flexion_angles(angles_deg: Iterable[float]) -> np.ndarray:
-    a = np.asarray(list(angles_deg), float)
-    if a.size == 0:
-        raise Knee3dError("no flexion angles given")
-    if not np.all(np.isfinite(a)):
-        raise Knee3dError(f"flexion angles must be finite numbers, got {a}")
-    bad = a[(a < MIN_FLEXION_DEG) | (a > MAX_FLEXION_DEG)]
-    if bad.size:
-        raise Knee3dError(f"flexion angle {bad[0]:g} deg is outside the model's range "
-                          f"[{MIN_FLEXION_DEG:g}, {MAX_FLEXION_DEG:g}] deg")
-    return a
+    """The angles (deg) as an array; a :class:`Knee3dError` for none, or one outside 0-120 deg."""
+    return check_flexion_deg(angles_deg, "passive")
+
+
+def check_laxity_load(test: str, load: float) -> float:
+    """The magnitude ``load`` of laxity ``test`` (N or N m) as a float; a :class:`Knee3dError` for an unknown
+    test, a negative or non-finite load, or one beyond what any knee carries (``knee3d.limits``)."""
+    if test not in LAXITY_TESTS:
+        raise Knee3dError(f"unknown laxity test {test!r}; valid tests: {', '.join(LAXITY_TESTS)}")
+    spec = LAXITY_TESTS[test]
+    try:
+        ok = bool(np.isfinite(load) and load >= 0)
+    except TypeError:
+        ok = False
+    if not ok:
+        raise Knee3dError(f"laxity load must be a finite magnitude >= 0 (its direction comes from the test), "
+                          f"got {load!r}")
+    return check_load_value(spec.load_field, load, f"{test} laxity load")
+
+
+def laxity_load_limits() -> dict:
+    """{test: (covered, refused above, unit)}: the magnitudes the data cover and the largest accepted."""
+    return {t: (TIBIAL_LOAD_LIMITS[s.load_field].covered, TIBIAL_LOAD_LIMITS[s.load_field].refused_above, s.load_unit)
+            for t, s in LAXITY_TESTS.items()}
 
 
 def displacement(test: LaxityTest, loaded: EquilibriumResult, unloaded: EquilibriumResult) -> float:
@@ -158,11 +177,9 @@ class LaxityResult:
 def laxity(knee: PassiveKnee, test: str, load: float, flexion_deg, conditions: PassiveConditions = PassiveConditions(),
            options: SolverOptions = SolverOptions(), progress: Callable | None = None,
            unloaded: PassiveSweep | None = None) -> LaxityResult:
-    """Laxity ``test`` (see LAXITY_TESTS) under ``load`` (N or N m, >= 0) at each flexion angle."""
-    if test not in LAXITY_TESTS:
-        raise Knee3dError(f"unknown laxity test {test!r}; valid tests: {', '.join(LAXITY_TESTS)}")
-    if not np.isfinite(load) or load < 0:
-        raise Knee3dError(f"laxity load must be a finite magnitude >= 0 (its direction comes from the test), got {load}")
+    """Laxity ``test`` (see LAXITY_TESTS) under ``load`` (N or N m, >= 0; refused beyond
+    :func:`laxity_load_limits` before any solve) at each flexion angle (deg, 0-120)."""
+    load = check_laxity_load(test, load)
     spec = LAXITY_TESTS[test]
     angles = check_flexion_angles(flexion_deg)
     data = knee.create_data()

@@ -36,7 +36,7 @@ MIN_CONTINUATION_STEP = 1.0 / 64
 _FAILURES = (Knee3dError, MuscleSolveError, np.linalg.LinAlgError, FloatingPointError)
 
 # bookkeeping columns of a sweep row (and the validity flags, text): stored, but not outputs of a study
-_NOT_OUTPUTS = ("flexion_deg", "converged", "status", "iterations", "residual_norm", "validity")
+_NOT_OUTPUTS = ("flexion_deg", "converged", "valid", "status", "iterations", "residual_norm", "validity_reasons")
 
 
 def is_output_column(name: str) -> bool:
