@@ -39,6 +39,8 @@ LAYER = {
     "problems": 6, "equilibrium": 6, "isometric": 6,
     "experiments": 7,
     "outputs": 8,
+    # the one-call Python API (knees, tasks, named results, tables): beside the outputs it writes with
+    "api": 8,
     # the command line: its shared vocabulary, the commands with modules of their own, the parser
     "cli_common": 9, "cli_view": 10, "cli_sensitivity": 10, "cli": 11,
     "__init__": 12, "__main__": 12,
