@@ -18,6 +18,7 @@ builders as the command line's tables (``knee3d.experiments.columns``), so the t
 from __future__ import annotations
 
 import math
+import numbers
 import re
 from dataclasses import dataclass, field
 from enum import Enum
@@ -345,7 +346,7 @@ def solve(knee: PassiveKnee | IsometricKnee, task: str, flexion_deg, *, load: fl
         raise Knee3dError(f"unknown task {task!r}; valid tasks: {', '.join(TASK_NAMES)}")
     if isinstance(flexion_deg, (str, bytes)):
         raise Knee3dError(f"flexion_deg must be a number or a sequence of numbers (deg), got {flexion_deg!r}")
-    single = np.ndim(flexion_deg) == 0 and not hasattr(flexion_deg, "__iter__")
+    single = isinstance(flexion_deg, numbers.Real) or (isinstance(flexion_deg, np.ndarray) and flexion_deg.ndim == 0)
     isometric = task in ISOMETRIC_TASKS
     if isometric:
         if not isinstance(knee, IsometricKnee):

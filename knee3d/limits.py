@@ -193,7 +193,14 @@ def clinical_tibial_pose(q) -> dict:
 
 def pose_reasons(q, limits: ValidityLimits = LIMITS) -> list[str]:
     """Reasons of a tibial pose outside the region the model is fitted to (mm and deg in the text)."""
-    if q is None or not np.all(np.isfinite(q)):
+    if q is None:
+        return []
+    q = np.asarray(q, float)
+    # |ap| and |ml| are bounded by the translation's norm: most states need no more than this test
+    if (abs(q[4]) <= limits.tibia_adduction_rad and abs(q[5]) <= limits.tibia_internal_rotation_rad
+            and q[0] * q[0] + q[1] * q[1] + q[2] * q[2] <= limits.tibia_translation_m ** 2):
+        return []
+    if not np.all(np.isfinite(q)):
         return []
     p = clinical_tibial_pose(q)
     out = [f"tibia_{k}_mm {1e3 * p[k]:.1f} beyond +-{1e3 * limits.tibia_translation_m:g}"
@@ -206,6 +213,8 @@ def pose_reasons(q, limits: ValidityLimits = LIMITS) -> list[str]:
 
 def _contact_flags(contact, limits):
     out = []
+    if not np.any(contact.depth_ratio > limits.layer_depth_ratio):
+        return out
     for side, r in zip(("medial", "lateral"), contact.depth_ratio):
         if np.isfinite(r) and r > limits.layer_depth_ratio:
             out.append(f"tf_{side}_depth_ratio {r:.2f} > {limits.layer_depth_ratio:g}")
@@ -213,8 +222,9 @@ def _contact_flags(contact, limits):
 
 
 def _ligament_flags(names, ligaments, limits, prefix="lig"):
-    return [f"{prefix}_{n}_strain {e:.3f} > {limits.ligament_strain:g}"
-            for n, e in zip(names, ligaments.strains) if e > limits.ligament_strain]
+    e = np.asarray(ligaments.strains)
+    return [f"{prefix}_{names[i]}_strain {e[i]:.3f} > {limits.ligament_strain:g}"
+            for i in np.flatnonzero(e > limits.ligament_strain)]
 
 
 def passive_validity(knee, state, limits: ValidityLimits = LIMITS, load=None) -> list[str]:
@@ -236,10 +246,13 @@ def isometric_validity(knee, state, limits: ValidityLimits = LIMITS) -> list[str
     out += _ligament_flags(knee.passive.ligaments.names, state.ligaments, limits)
     out += _ligament_flags(knee.stabilizers.names, state.stabilizers, limits, prefix="pfl")
     out += pose_reasons(state.q, limits)
-    ln = state.hill.normalized_fiber_length
+    active = np.flatnonzero(np.asarray(state.activation) >= limits.activation_threshold)
+    if active.size == 0:
+        return out
+    ln = np.asarray(state.hill.normalized_fiber_length)[active]
     fl = knee.hill.active_force_length(ln)
-    for n, a, f, l in zip(knee.muscle_names, state.activation, fl, ln):
-        if a >= limits.activation_threshold and (not np.isfinite(f) or f < limits.active_force_fraction):
+    for n, f, l in zip([knee.muscle_names[i] for i in active], fl, ln):
+        if not np.isfinite(f) or f < limits.active_force_fraction:
             where = "slack musculotendon unit" if not np.isfinite(l) else f"fibre {l:.3f} l0"
             out.append(f"mus_{n} active force-length {0.0 if not np.isfinite(f) else f:.3f} < "
                        f"{limits.active_force_fraction:g} ({where})")
