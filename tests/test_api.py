@@ -171,6 +171,7 @@ def test_laxity_result_is_named_from_its_row(knee):
     assert isinstance(res, knee3d.TaskResult) and res.converged and res.valid
     ref = knee3d.laxity(knee, "anterior", 100.0, [30])
     assert res.displacement_mm == pytest.approx(ref.displacement[0], rel=1e-12)
+    assert ref.converged.tolist() == ref.valid.tolist() == [True]
     assert 2 < res.displacement_mm < 15
     with pytest.raises(knee3d.Knee3dError, match="in mm"):
         res.displacement_deg
@@ -243,6 +244,8 @@ def test_csv_round_trip(knee, tmp_path):
                           r.result) for r, b in zip(sweep, back)))
     again_back = knee3d.read_csv(again.to_csv(tmp_path / "q.csv"))
     assert len(again_back) == 2 and all(_same(x, y) for x, y in zip(again_back, back))
+    ref = knee3d.passive_path(knee, [0, 30])
+    assert ref.valid.tolist() == [r.valid for r in sweep] and ref.converged.all()
     frame = sweep.to_dataframe()
     assert list(frame.columns) == list(rows[0]) and len(frame) == 2
     assert frame["valid"].tolist() == [True, True]

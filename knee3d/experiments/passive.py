@@ -119,6 +119,16 @@ class PassiveSweep:
     load: TibialLoad = TibialLoad()
     knee: PassiveKnee | None = field(default=None, repr=False)
 
+    @property
+    def converged(self) -> np.ndarray:
+        """Per angle: the solve converged."""
+        return np.array([r.converged for r in self.results], bool)
+
+    @property
+    def valid(self) -> np.ndarray:
+        """Per angle: converged with no validity reason (``EquilibriumResult.validity_reasons``)."""
+        return np.array([r.valid for r in self.results], bool)
+
 
 def _continuation_start(knee, angle_rad, x, last_angle_rad, conditions, opts, max_gap_deg=10.0, data=None):
     """Walk from the last converged angle to ``angle_rad`` in steps <= ``max_gap_deg`` (a scheduled
@@ -172,6 +182,16 @@ class LaxityResult:
     loaded: list
     unloaded: list
     conditions: PassiveConditions
+
+    @property
+    def converged(self) -> np.ndarray:
+        """Per angle: the loaded and the unloaded solve converged."""
+        return np.array([r.converged and u.converged for r, u in zip(self.loaded, self.unloaded)], bool)
+
+    @property
+    def valid(self) -> np.ndarray:
+        """Per angle: converged, and the loaded state has no validity reason."""
+        return self.converged & np.array([r.valid for r in self.loaded], bool)
 
 
 def laxity(knee: PassiveKnee, test: str, load: float, flexion_deg, conditions: PassiveConditions = PassiveConditions(),
