@@ -255,13 +255,23 @@ class TibiofemoralContact:
                              _NAN_2x2, _NAN_2x2x3, F, _NAN_2x2, _NAN_2, peak, float(U), f, df, dx)
         return self.with_details(state) if details else state
 
-    def kernel_parameters(self, workspace: WarmStart, body: int) -> "ContactParameters":
+    def kernel_parameters(self, workspace: WarmStart, body: int, nq: int = 12) -> "ContactParameters":
         """The constants and warm starts :func:`tf_into` reads (``body``: the tibia's row in a BodyStack)."""
         st = self._stack
         return ContactParameters(int(body), self.plane_normals_body, self.plane_points_body, workspace.values,
                                  workspace.known, self._sample_points, self._sample_normals, st.A, st.b, st.c,
                                  st.hessians, st.hessian_adjugates, st.hessian_determinants, self.aggregate_modulus,
-                                 self.layer_thickness, self._law_codes, 50)
+                                 self.layer_thickness, self._law_codes, 50, np.zeros((2, 3)), np.zeros(2), np.zeros(2),
+                                 np.zeros(2), np.zeros(1), np.zeros((2, 3)), np.zeros((2, 3, nq)), np.zeros((2, 3, nq)))
+
+    def state_from(self, p: "ContactParameters", derivatives: bool) -> ContactState:
+        """The :class:`ContactState` (no details) of the last :func:`tf_into` on ``p`` (copies)."""
+        xs, normals, depth = p.warm.copy(), p.out_normals.copy(), p.out_depth.copy()
+        return ContactState(xs, xs + depth[:, None] * normals, normals, depth, depth / self.layer_thickness,
+                            _NAN_2x2, _NAN_2x2x3, p.out_force.copy(), _NAN_2x2, _NAN_2, p.out_peak.copy(),
+                            float(p.out_energy[0]),
+                            p.out_forces.copy(), p.out_dforces.copy() if derivatives else None,
+                            p.out_dpoints.copy() if derivatives else None)
 
     def with_details(self, state: ContactState) -> ContactState:
         """``state`` with the principal radii and directions at its contact points and the contact
@@ -585,6 +595,16 @@ class ContactParameters(NamedTuple):
     thickness: np.ndarray
     law: np.ndarray
     max_iter: int
+    # outputs of the last evaluation: plateau normals (2, 3), depth, force, peak pressure (2), energy (1),
+    # the forces on the tibia (2, 3), their q-derivatives and those of the contact points (2, 3, nq)
+    out_normals: np.ndarray
+    out_depth: np.ndarray
+    out_force: np.ndarray
+    out_peak: np.ndarray
+    out_energy: np.ndarray
+    out_forces: np.ndarray
+    out_dforces: np.ndarray
+    out_dpoints: np.ndarray
 
 
 @_jit
@@ -604,6 +624,15 @@ def tf_into(p, bodies, tau, dtau, derivatives):
         return 2
     p.warm[:] = xs
     p.known[:] = True
+    p.out_normals[:] = normals
+    p.out_depth[:] = depth
+    p.out_force[:] = F
+    p.out_peak[:] = peak
+    p.out_energy[0] = U
+    p.out_forces[:] = f
+    if derivatives:
+        p.out_dforces[:] = df
+        p.out_dpoints[:] = dx
     nq = J.shape[1]
     tt, dt = wrench_kernel(J, dJ, xs, f, df, dx, np.zeros(3), np.zeros((3, nq)), derivatives)
     for k in range(nq):

@@ -84,6 +84,9 @@ class PathBundles(ForceElement):
     def kernel_parameters(self, workspace):
         return self.ligaments.kernel_parameters(workspace)
 
+    def evaluation_from(self, p, kin, inputs, multipliers, acc, m, derivatives):
+        return self.ligaments.state_from(p, kin.stacked(), derivatives)
+
     def columns(self, ev) -> dict:
         row = {}
         for n, T, e in zip(self.ligaments.names, ev.tensions, ev.strains):
@@ -150,6 +153,11 @@ class Muscles(ForceElement):
     def kernel_inputs(self, inputs):
         return np.asarray(inputs["activation"], float)
 
+    def evaluation_from(self, p, kin, inputs, multipliers, acc, m, derivatives):
+        path = self.paths.evaluation_from(p.paths, kin.stacked(), derivatives)
+        act = inputs["activation"]
+        return MuscleEvaluation(path, self.hill.solve(path.length, act, check=False), act)
+
     def columns(self, ev) -> dict:
         row = {f"mus_{n}_N": F for n, F in zip(self.names, ev.forces)}
         row["quadriceps_N"] = float(ev.forces[self._extensors].sum())
@@ -188,6 +196,9 @@ class TibiofemoralContact(ForceElement):
 
     def kernel_parameters(self, workspace):
         return self.contact.kernel_parameters(workspace, BODIES.index("tibia"))
+
+    def evaluation_from(self, p, kin, inputs, multipliers, acc, m, derivatives):
+        return self.contact.state_from(p, derivatives)
 
     def columns(self, con) -> dict:
         if np.isnan(con.area).all():
@@ -239,7 +250,12 @@ class Gravity(ForceElement):
     kernel = ("knee3d.elements", "gravity_kernel")
 
     def kernel_parameters(self, workspace):
-        return BodyPointParameters(BODIES.index(self.body), np.asarray(self.com_body, float))
+        return BodyPointParameters(BODIES.index(self.body), np.asarray(self.com_body, float), np.zeros(6 + 12))
+
+    def evaluation_from(self, p, kin, inputs, multipliers, acc, m, derivatives):
+        if inputs.get("gravity", self.gravity_m_s2) is None:
+            return None
+        return PointForceEvaluation(p.out[:3].copy(), p.out[3:6].copy(), p.out[6:].copy())
 
     def kernel_inputs(self, inputs):
         g = inputs.get("gravity", self.gravity_m_s2)
@@ -302,7 +318,12 @@ class TibialRigLoad(ForceElement):
     kernel = ("knee3d.elements", "rig_load_kernel")
 
     def kernel_parameters(self, workspace):
-        return BodyPointParameters(BODIES.index("tibia"), np.zeros(3))
+        return BodyPointParameters(BODIES.index("tibia"), np.zeros(3), np.zeros(6 + 12))
+
+    def evaluation_from(self, p, kin, inputs, multipliers, acc, m, derivatives):
+        if inputs.get("load") is None:
+            return None
+        return PointForceEvaluation(p.out[:3].copy(), p.out[3:6].copy(), p.out[6:].copy())
 
     def kernel_inputs(self, inputs):
         load = inputs.get("load")
@@ -402,7 +423,11 @@ class PatellarLigament(ConstraintElement):
 
     def kernel_parameters(self, workspace):
         return LigamentLineParameters(BODIES.index("tibia"), BODIES.index("patella"), self.tuberosity, self.apex,
-                                      self.length_m)
+                                      self.length_m, np.zeros(7))
+
+    def evaluation_from(self, p, kin, inputs, multipliers, acc, m, derivatives):
+        return PatellarLigamentEvaluation(float(multipliers[m]), float(p.out[0]), p.out[1:4].copy(),
+                                          p.out[4:7].copy())
 
     def columns(self, ev) -> dict:
         return {"patellar_ligament_N": ev.tension_N}
@@ -474,6 +499,9 @@ class PatellofemoralFacets(ConstraintElement):
 
     def kernel_parameters(self, workspace):
         return self.contact.kernel_parameters(workspace, BODIES.index("patella"))
+
+    def evaluation_from(self, p, kin, inputs, multipliers, acc, m, derivatives):
+        return FacetEvaluation(self.contact.state_from(p, derivatives), np.array(multipliers[m:m + 2], float))
 
     def columns(self, ev) -> dict:
         names = self.contact.names
@@ -557,7 +585,10 @@ class PadReaction(ConstraintElement):
     kernel = ("knee3d.elements", "pad_kernel")
 
     def kernel_parameters(self, workspace):
-        return BodyPointParameters(BODIES.index("tibia"), self.pad_point_m)
+        return BodyPointParameters(BODIES.index("tibia"), self.pad_point_m, np.zeros(6))
+
+    def evaluation_from(self, p, kin, inputs, multipliers, acc, m, derivatives):
+        return PadEvaluation(float(multipliers[m]), p.out[:3].copy(), p.out[3:6].copy(), acc.unit_force[:, m].copy())
 
 
 @dataclass
@@ -583,10 +614,12 @@ class MuscleParameters(NamedTuple):
 
 
 class BodyPointParameters(NamedTuple):
-    """A body's row in the BodyStack and a point on it (body frame, m)."""
+    """A body's row in the BodyStack, a point on it (body frame, m) and the kernel's outputs (``out``:
+    the element's point, force and own generalized force, as its evaluation reports them)."""
 
     body: int
     point: np.ndarray
+    out: np.ndarray
 
 
 class LigamentLineParameters(NamedTuple):
@@ -595,6 +628,7 @@ class LigamentLineParameters(NamedTuple):
     tuberosity: np.ndarray
     apex: np.ndarray
     length: float
+    out: np.ndarray  # (7,): the length (m) and the two attachments (world) at the last evaluation
 
 
 @_jit
@@ -623,9 +657,19 @@ def gravity_kernel(p, x, q, bodies, lam, acc, m, e, derivatives):
     if x[0] == 0.0:
         return 0
     b = p.body
-    _gravity_into_kernel(bodies.rotation[b], bodies.translation[b], bodies.jacobian[b], bodies.jacobian_derivative[b],
-                         p.point, x[1:4], derivatives, acc.tau, acc.dtau_dq)
+    xw, f, g = _gravity_into_kernel(bodies.rotation[b], bodies.translation[b], bodies.jacobian[b],
+                                    bodies.jacobian_derivative[b], p.point, x[1:4], derivatives, acc.tau, acc.dtau_dq)
+    _point_force_out(p.out, xw[0], f[0], g)
     return 0
+
+
+@_jit
+def _point_force_out(out, x, f, g):
+    for a in range(3):
+        out[a] = x[a]
+        out[3 + a] = f[a]
+    for k in range(g.shape[0]):
+        out[6 + k] = g[k]
 
 
 @_jit
@@ -662,19 +706,24 @@ def rig_load_kernel(p, x, q, bodies, lam, acc, m, e, derivatives):
     x0 = np.empty((1, 3))
     for a in range(3):
         x0[0, a] = t[a]
-    wrench_into_kernel(J, dJ, x0, f, df, point_jacobians_kernel(x0, J), moment, dmoment, derivatives, acc.tau,
-                       acc.dtau_dq)
+    g = wrench_into_kernel(J, dJ, x0, f, df, point_jacobians_kernel(x0, J), moment, dmoment, derivatives, acc.tau,
+                           acc.dtau_dq)
+    _point_force_out(p.out, x0[0], f[0], g)
     return 0
 
 
 @_jit
 def patellar_ligament_kernel(p, x, q, bodies, lam, acc, m, e, derivatives):
     bt, bp = p.tibia, p.patella
-    _patellar_ligament_into(bodies.rotation[bt], bodies.translation[bt], bodies.jacobian[bt],
-                            bodies.jacobian_derivative[bt], bodies.rotation[bp], bodies.translation[bp],
-                            bodies.jacobian[bp], bodies.jacobian_derivative[bp], p.tuberosity, p.apex, derivatives,
-                            lam[m], p.length, m, e, acc.tau, acc.dtau_dq, acc.unit_force, acc.constraint,
-                            acc.dconstraint_dq)
+    L, xt, xa = _patellar_ligament_into(bodies.rotation[bt], bodies.translation[bt], bodies.jacobian[bt],
+                                        bodies.jacobian_derivative[bt], bodies.rotation[bp], bodies.translation[bp],
+                                        bodies.jacobian[bp], bodies.jacobian_derivative[bp], p.tuberosity, p.apex,
+                                        derivatives, lam[m], p.length, m, e, acc.tau, acc.dtau_dq, acc.unit_force,
+                                        acc.constraint, acc.dconstraint_dq)
+    p.out[0] = L
+    for a in range(3):
+        p.out[1 + a] = xt[0, a]
+        p.out[4 + a] = xa[0, a]
     return 0
 
 
@@ -691,6 +740,9 @@ def facets_kernel(p, x, q, bodies, lam, acc, m, e, derivatives):
 @_jit
 def pad_kernel(p, x, q, bodies, lam, acc, m, e, derivatives):
     b = p.body
-    _pad_into(bodies.rotation[b], bodies.translation[b], bodies.jacobian[b], bodies.jacobian_derivative[b], p.point,
-              derivatives, lam[m], m, acc.tau, acc.dtau_dq, acc.unit_force)
+    xp, d, G = _pad_into(bodies.rotation[b], bodies.translation[b], bodies.jacobian[b], bodies.jacobian_derivative[b],
+                         p.point, derivatives, lam[m], m, acc.tau, acc.dtau_dq, acc.unit_force)
+    for a in range(3):
+        p.out[a] = xp[a]
+        p.out[3 + a] = d[a]
     return 0

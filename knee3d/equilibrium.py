@@ -246,7 +246,7 @@ def equilibrium_result(knee: PassiveKnee, sol, flexion_rad: float, load: TibialL
     """The passive result of a :class:`~knee3d.problems.Solution` (its state from the last evaluation)."""
     r = sol.r
     ev = sol.evaluation
-    state = knee.state_of(ev.q, ev.kin, ev.acc, ev.J is not None, True) if ev is not None else None
+    state = knee.state_of(ev.q, ev.kin, ev.acc, ev.J is not None, True) if ev is not None and not ev.compiled else None
     f_res = float(np.abs(r[TRANSLATIONS]).max())
     m_res = float(np.abs(r[ROTATIONS]).max())
     message = sol.message if sol.converged else (

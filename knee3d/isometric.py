@@ -512,7 +512,8 @@ def solve_isometric(knee: IsometricKnee, task: IsometricTask, flexion_rad: float
 
 
 def _result_of(knee, task, flexion_rad, sol: Solution) -> IsometricResult:
-    state = knee.state(sol.evaluation) if sol.evaluation is not None else None
+    ev = sol.evaluation
+    state = knee.state(ev) if ev is not None and not ev.compiled else None
     message = sol.message if sol.converged else (
         f"{sol.message}; stopped after {sol.iterations} iterations at scaled residual {sol.residual_norm():.3e}")
     return isometric_result(knee, task, flexion_rad, sol.z, sol.r, sol.status, message, sol.log, sol.condition, state)

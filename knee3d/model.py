@@ -70,6 +70,14 @@ class Accumulator:
         self.dconstraint_dmultiplier = np.zeros((n_equations, n_multipliers))
         self.evaluations: dict = {}
 
+    def copy(self) -> "Accumulator":
+        """A copy of the arrays (no evaluations)."""
+        new = Accumulator.__new__(Accumulator)
+        for name in ("tau", "dtau_dq", "unit_force", "constraint", "dconstraint_dq", "dconstraint_dmultiplier"):
+            setattr(new, name, getattr(self, name).copy())
+        new.evaluations = {}
+        return new
+
     def arrays(self) -> AccumulatorArrays:
         return AccumulatorArrays(self.tau, self.dtau_dq, self.unit_force, self.constraint, self.dconstraint_dq,
                                  self.dconstraint_dmultiplier)
@@ -110,6 +118,11 @@ class ForceElement:
     def kernel_inputs(self, inputs: dict) -> np.ndarray:
         """The element's inputs packed for its kernel (a float array)."""
         return _NO_INPUTS
+
+    # evaluation_from(parameters, kin, inputs, multipliers, acc, m, derivatives): the element's evaluation
+    # (what ``add`` returns) from the outputs its kernel left in ``parameters`` (None: the element
+    # has none, and outputs come from its methods)
+    evaluation_from = None
 
     def add(self, kin: KinematicState, inputs: dict, workspace, acc: Accumulator, derivatives: bool):
         """Add the generalized force at ``kin`` (and with ``derivatives`` its q-derivative) into
@@ -182,16 +195,37 @@ class KneeModel:
                                                 [(m, e) for _, _, m, e, _ in self._plan])
         return self._compiled or None
 
-    def assemble_compiled(self, data: "KneeData", q, multipliers, inputs: dict, derivatives: bool = True):
-        """:meth:`assemble` in one compiled call, without the elements' evaluations: returns (kin, acc,
-        status), acc the data's reused accumulator (overwritten by the next call). status 0: done;
-        otherwise the number (from 1) of the element whose kernel could not finish (nothing of it was
-        committed): evaluate by :meth:`assemble`, which restarts its inner solvers or raises."""
+    def assemble_compiled(self, data: "KneeData", q, multipliers, inputs: dict, derivatives: bool = True,
+                          outputs: bool = False):
+        """:meth:`assemble` in one compiled call: returns (kin, acc, status). Without ``outputs``, acc is
+        the data's reused accumulator (overwritten by the next call) and has no evaluations; with
+        ``outputs`` (:attr:`compiled_outputs`), a copy with every element's evaluation built from its
+        kernel's outputs. status 0: done; otherwise the number (from 1) of the element whose kernel
+        could not finish (nothing of it was committed): evaluate by :meth:`assemble`, which restarts
+        its inner solvers or raises."""
         fn = self.compiled
         kin = self.kinematics.compute(q, derivatives, self._patella_derivatives, data=data.pin)
         acc = data.compiled_accumulator()
-        status = fn(kin.q, kin.stacked(), multipliers, acc[1], derivatives, *data.kernel_arguments(inputs, self))
-        return kin, acc[0], status
+        args = data.kernel_arguments(inputs, self)
+        status = fn(kin.q, kin.stacked(), multipliers, acc[1], derivatives, *args)
+        if not outputs or status:
+            return kin, acc[0], status
+        return kin, self.outputs_of_last(data, kin, multipliers, inputs, derivatives), 0
+
+    def outputs_of_last(self, data: "KneeData", kin, multipliers, inputs: dict, derivatives: bool) -> Accumulator:
+        """A copy of the data's compiled accumulator with every element's evaluation built from its
+        kernel's outputs: those of the last compiled assembly, which must have been at ``kin`` with
+        ``multipliers``, ``inputs``, ``derivatives`` and have finished (no work is repeated)."""
+        out = data.compiled_accumulator()[0].copy()
+        ev = out.evaluations
+        for el, p, (_, _, m, _, _) in zip(self.elements, data.kernel_parameters(self), self._plan):
+            ev[el.name] = el.evaluation_from(p, kin, inputs, multipliers, out, m, derivatives)
+        return out
+
+    @property
+    def compiled_outputs(self) -> bool:
+        """True when the compiled assembly can also give every element's evaluation (outputs)."""
+        return self.compiled is not None and all(el.evaluation_from is not None for el in self.elements)
 
     def __getstate__(self):
         state = dict(self.__dict__)

@@ -735,7 +735,20 @@ class PatellofemoralContact:
                                self._sample_u, self._sample_x, self._sample_off, self._theta_range,
                                self._support_theta, self._support_lo, self._support_hi, self._support_off,
                                self._outline_u, self._outline_v, self._outline_off, 40, np.zeros(2),
-                               np.zeros((2, nq)), np.zeros((2, nq, nq)))
+                               np.zeros((2, nq)), np.zeros((2, nq, nq)), np.zeros((3, 2, 3)), np.zeros((2, 2)),
+                               np.zeros((2, 2, 3)), np.zeros((2, 2), bool), np.zeros(1, np.int64),
+                               np.zeros((2, 3, nq)))
+
+    def state_from(self, p: "FacetParameters", derivatives: bool) -> PatellofemoralContactState:
+        """The :class:`PatellofemoralContactState` of the last :func:`pf_gaps_into` on ``p`` (copies)."""
+        x, y, n = (p.out_points[i].copy() for i in range(3))
+        s, curv = p.warm.copy(), p.out_curvatures.copy()
+        return PatellofemoralContactState(x, y, n, p.gap.copy(), s[:, :2].copy(), p.out_within[0].copy(), curv,
+                                          p.out_directions.copy(), curv[:, 0] > 0, int(p.out_iterations[0]),
+                                          p.dgap.copy() if derivatives else None,
+                                          p.d2gap.copy() if derivatives else None,
+                                          p.out_dpoints.copy() if derivatives else None, s[:, 2:].copy(),
+                                          p.out_within[1].copy())
 
 _NO_DJ = np.zeros((6, 12, 12))
 
@@ -900,6 +913,15 @@ class FacetParameters(NamedTuple):
     gap: np.ndarray
     dgap: np.ndarray
     d2gap: np.ndarray
+    # outputs of the last evaluation: groove points, facet points, normals (3, 2, 3); relative
+    # curvatures (2, 2) and directions (2, 2, 3); within the groove's and the facet's fits (2, 2);
+    # the inner iterations; d(groove point)/dq (2, 3, nq)
+    out_points: np.ndarray
+    out_curvatures: np.ndarray
+    out_directions: np.ndarray
+    out_within: np.ndarray
+    out_iterations: np.ndarray
+    out_dpoints: np.ndarray
 
 
 @_jit
@@ -918,6 +940,16 @@ def pf_gaps_into(p, bodies, derivatives):
         return 1
     p.warm[:] = s
     p.known[:] = True
+    p.out_points[0] = x
+    p.out_points[1] = y
+    p.out_points[2] = n
+    p.out_curvatures[:] = curv
+    p.out_directions[:] = dirs
+    p.out_within[0] = within
+    p.out_within[1] = fwithin
+    p.out_iterations[0] = iters[0] + iters[1]
+    if derivatives:
+        p.out_dpoints[:] = dx
     nq = J.shape[1]
     for i in range(2):
         p.gap[i] = gap[i]

@@ -155,9 +155,13 @@ class Problem:
         raise NotImplementedError
 
     def solver_evaluate(self, data: KneeData, z) -> Evaluation:
-        """The evaluation :func:`newton` iterates on (residual and Jacobian; a compiled one where the
-        problem has it: then :func:`newton` evaluates the solution's outputs once at the end)."""
+        """The evaluation :func:`newton` iterates on (residual and Jacobian; a compiled one without
+        outputs where the problem has it: :meth:`with_outputs` then gives the solution's)."""
         return self.evaluate(data, z)
+
+    def with_outputs(self, data: KneeData, ev: Evaluation) -> Evaluation:
+        """``ev`` with its elements' evaluations (an evaluation of :meth:`solver_evaluate` may lack them)."""
+        return self.evaluate(data, ev.z) if ev.compiled else ev
 
     def converged(self, r, options: SolverOptions) -> bool:
         return all(np.abs(r[b.slice]).max() <= b.tolerance for b in self.equation_blocks)
@@ -375,21 +379,25 @@ class EquilibriumProblem(Problem):
                                   self.moment_scale_m, self.recoverable, name or f"{self.name} (reduced)")
 
     # -- evaluation -----------------------------------------------------------------------------
-    def evaluate(self, data: KneeData, z, derivatives: bool = True, outputs: bool = True) -> Evaluation:
-        """Residual and (with ``derivatives``) its exact Jacobian at ``z``. With ``outputs=False`` the
-        model's compiled assembly is used where it has one (``KneeModel.assemble_compiled``: the same
-        sums in one call, no element evaluations: ``Evaluation.acc`` is None); where a kernel cannot
-        finish, the elements' methods evaluate instead (they restart their inner solvers or raise)."""
+    def evaluate(self, data: KneeData, z, derivatives: bool = True, outputs: bool = True,
+                 compiled: bool = True) -> Evaluation:
+        """Residual and (with ``derivatives``) its exact Jacobian at ``z``, from the model's compiled
+        assembly where it has one (``KneeModel.assemble_compiled``: the same sums in one call; with
+        ``outputs`` the elements' evaluations from their kernels' outputs, without them none:
+        ``Evaluation.compiled``); ``compiled=False``, or where a kernel cannot finish, from the
+        elements' methods (which restart their inner solvers or raise)."""
         z = np.asarray(z, float)
         q = self.q(z)
         lam = self.multipliers(z)
         acc = None
-        if not outputs and self.model.compiled is not None:
-            kin, acc, status = self.model.assemble_compiled(data, q, lam, self.inputs, derivatives)
+        model = self.model
+        if compiled and (model.compiled_outputs if outputs else model.compiled is not None):
+            kin, acc, status = model.assemble_compiled(data, q, lam, self.inputs, derivatives, outputs)
             if status:
                 acc = None
-        if acc is None:
-            kin, acc = self.model.assemble(data, q, lam, self.inputs, derivatives)
+        if acc is None or outputs:
+            if acc is None:
+                kin, acc = model.assemble(data, q, lam, self.inputs, derivatives)
             keep = acc
         else:
             keep = None  # (the compiled accumulator is reused by the next call)
@@ -411,6 +419,16 @@ class EquilibriumProblem(Problem):
 
     def solver_evaluate(self, data: KneeData, z) -> Evaluation:
         return self.evaluate(data, z, True, outputs=False)
+
+    def with_outputs(self, data: KneeData, ev: Evaluation) -> Evaluation:
+        """``ev`` with the elements' evaluations: from the kernels' outputs when ``ev`` is the data's
+        last compiled evaluation (nothing is evaluated again), else by evaluating at ``ev.z``."""
+        if not ev.compiled:
+            return ev
+        if not self.model.compiled_outputs:
+            return self.evaluate(data, ev.z, ev.J is not None)
+        acc = self.model.outputs_of_last(data, ev.kin, ev.multipliers, self.inputs, ev.J is not None)
+        return Evaluation(ev.z, ev.q, ev.multipliers, ev.kin, acc, ev.r, ev.J)
 
     def converged(self, r, options: SolverOptions) -> bool:
         """Every equation block within its tolerance (forces, moments: the options'; constraints: theirs)."""
@@ -475,7 +493,7 @@ class Solution:
 
     def outputs(self) -> dict:
         """Every element's named outputs at the solution (the model's columns)."""
-        if self.evaluation is None:
+        if self.evaluation is None or self.evaluation.compiled:
             return {}
         return self.problem.model.columns(self.evaluation.evaluations)
 
@@ -503,21 +521,13 @@ def newton(problem: Problem, data: KneeData, z0, options: SolverOptions = Solver
     cond = np.inf
     recoverable = problem.recoverable
     try:
-        ev = problem.solver_evaluate(data, z)
+        ev = last = problem.solver_evaluate(data, z)
     except recoverable as exc:
         return Solution(problem, Status.EVALUATION_FAILED, str(exc), z, np.full(problem.n_equations, np.inf), (), cond)
     r, Jr = ev.r, ev.J
-    last_norm = None
     for it in range(opts.max_iterations + 1):
         rs = scale * r
         merit = 0.5 * rs @ rs
-        norm = np.sqrt(2.0 * merit)
-        # Newton converges quadratically near a solution, |r+| ~ C |r|^2: where the C of the last step
-        # predicts convergence at the next point, that point is evaluated with the elements' outputs,
-        # which the solution then needs (a wrong guess costs time only)
-        final_guess = last_norm is not None and last_norm > 0 and problem.converged(r * (norm / last_norm ** 2 * norm),
-                                                                                    opts)
-        last_norm = norm
         if problem.converged(r, opts):
             cond = np.linalg.cond(scale[:, None] * Jr)
             if cond > opts.max_condition:
@@ -548,9 +558,9 @@ def newton(problem: Problem, data: KneeData, z0, options: SolverOptions = Solver
             alpha = 1.0
             while alpha >= opts.min_step:
                 zt = z + alpha * dz
+                last = None
                 try:
-                    evt = (problem.evaluate(data, zt) if final_guess and alpha == 1.0 and kind == "newton"
-                           else problem.solver_evaluate(data, zt))
+                    evt = last = problem.solver_evaluate(data, zt)
                 except recoverable:
                     alpha *= 0.5
                     continue
@@ -569,11 +579,12 @@ def newton(problem: Problem, data: KneeData, z0, options: SolverOptions = Solver
         if not accepted:
             status, message = Status.LINE_SEARCH_FAILED, "no step reduced the residual (line search and LM failed)"
             break
-    if ev.compiled:  # the elements' evaluations at the last point, for the outputs
+    if ev.compiled:  # the elements' evaluations at z, for the outputs: from the kernels' outputs where z
+        # was the last point evaluated, else by evaluating there again (a failed line search)
         try:
-            ev = problem.evaluate(data, z)
-        except recoverable:  # (z evaluated a moment ago: an element that fails now is inconsistent)
-            raise Knee3dError(f"{problem.name}: the elements failed at the point their compiled kernels evaluated")
+            ev = problem.with_outputs(data, ev) if last is ev else problem.evaluate(data, z)
+        except recoverable:  # (then the solution has no outputs: Solution.evaluation.compiled)
+            pass
         r = ev.r
     return Solution(problem, status, message, z, r, tuple(log), float(cond), ev)
 

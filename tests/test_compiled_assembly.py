@@ -44,7 +44,7 @@ def _same(a, b, rtol=1e-12):
 def _warm_pair(knee, problem, z):
     """Two data with the same warm starts (those of an evaluation at z)."""
     d1 = knee.create_data()
-    problem.evaluate(d1, z)
+    problem.evaluate(d1, z, compiled=False)
     d2 = knee.create_data()
     d2.restore(d1.snapshot())
     return d1, d2
@@ -102,7 +102,7 @@ def test_a_kernel_that_cannot_finish_hands_over_to_the_elements(iknee, solved):
     names = [el.name for el in iknee.model.elements]
     assert status >= 1 and names[status - 1] in ("muscles", "ligaments")
     ev_c = p.evaluate(iknee.create_data(), solved.z, outputs=False)
-    ev_p = p.evaluate(iknee.create_data(), solved.z)
+    ev_p = p.evaluate(iknee.create_data(), solved.z, compiled=False)
     assert not ev_p.compiled
     assert np.allclose(ev_c.r, ev_p.r, rtol=1e-12, atol=1e-12 * np.abs(ev_p.r).max())
     assert np.allclose(ev_c.J, ev_p.J, rtol=1e-12, atol=1e-12 * np.abs(ev_p.J).max())
@@ -112,7 +112,8 @@ def test_newton_on_compiled_evaluations_finds_the_same_solution(iknee, solved, m
     task = IsometricTask("extension")
     z0 = solved.z + np.r_[np.full(5, 2e-4), np.zeros(6), np.zeros(4)]
     a = solve_isometric(iknee, task, solved.flexion_rad, z0, data=iknee.create_data())
-    monkeypatch.setattr(EquilibriumProblem, "solver_evaluate", lambda self, data, z: self.evaluate(data, z))
+    monkeypatch.setattr(EquilibriumProblem, "solver_evaluate",
+                        lambda self, data, z: self.evaluate(data, z, compiled=False))
     b = solve_isometric(iknee, task, solved.flexion_rad, z0, data=iknee.create_data())
     assert a.converged and b.converged
     assert a.iterations == b.iterations
@@ -156,6 +157,81 @@ def test_another_model_evaluated_with_this_data_uses_its_own_parameters(iknee, s
     p.evaluate(data, solved.z, outputs=False)  # binds the kernels to this knee
     ev_c = p_strong.evaluate(data, solved.z, outputs=False)
     assert ev_c.compiled
-    ev_p = p_strong.evaluate(data, solved.z)
+    ev_p = p_strong.evaluate(data, solved.z, compiled=False)
     assert np.abs(ev_c.r - ev_p.r).max() <= 1e-9 * np.abs(ev_p.r).max()
-    assert np.abs(ev_c.r - p.evaluate(data, solved.z).r).max() > 1.0  # (1.3 x the muscle forces: not the same knee)
+    assert np.abs(ev_c.r - p.evaluate(data, solved.z, compiled=False).r).max() > 1.0  # (1.3 x the muscle forces: not the same knee)
+
+
+
+def _same_columns(a, b, rtol=1e-10):
+    assert a.keys() == b.keys()
+    for k in a:
+        x, y = float(a[k]), float(b[k])
+        if np.isnan(y):
+            assert np.isnan(x), k
+        else:
+            assert abs(x - y) <= rtol * max(abs(y), 1.0), (k, x, y)
+
+
+@pytest.mark.parametrize("derivatives", [True, False])
+def test_outputs_from_the_kernels_equal_the_elements_outputs(iknee, solved, derivatives):
+    """Every element's evaluation built from its kernel's outputs gives the model's columns (the CSV's
+    values) and the named isometric state the elements' methods give, at the same warm starts."""
+    p = iknee.problem(solved.flexion_rad, solved.state.activation)
+    d1, d2 = _warm_pair(iknee, p, solved.z)
+    ev_c = p.evaluate(d1, solved.z, derivatives)
+    ev_p = p.evaluate(d2, solved.z, derivatives, compiled=False)
+    assert not ev_c.compiled and iknee.model.compiled_outputs
+    _same_columns(iknee.model.columns(ev_c.evaluations), iknee.model.columns(ev_p.evaluations))
+    sc, sp = iknee.state(ev_c), iknee.state(ev_p)
+    assert iknee.torque_of(sc, IsometricTask("extension")) == pytest.approx(
+        iknee.torque_of(sp, IsometricTask("extension")), rel=1e-12)
+    assert np.allclose(sc.generalized_force, sp.generalized_force, rtol=1e-12, atol=1e-9)
+    for a, b in zip(sc.ligaments.path.points, sp.ligaments.path.points):  # (the viewer's polylines)
+        assert np.allclose(a, b, rtol=1e-12, atol=1e-15)
+    if derivatives:
+        assert np.allclose(sc.patellofemoral.d2gap_dq2, sp.patellofemoral.d2gap_dq2, rtol=1e-10, atol=1e-9)
+
+
+def test_passive_outputs_from_the_kernels_equal_the_elements_outputs():
+    knee = PassiveKnee(load_parameters())
+    m = knee.model
+    load = TibialLoad(anterior_force_N=30.0, compression_N=20.0, internal_moment_Nm=1.0)
+    p = knee.problem(np.radians(30.0), load, SEATED_GRAVITY)
+    x = knee.seated_guess(np.radians(30.0))
+    d1 = m.create_data()
+    p.evaluate(d1, x, compiled=False)
+    d2 = m.create_data()
+    d2.restore(d1.snapshot())
+    ev_c, ev_p = p.evaluate(d1, x), p.evaluate(d2, x, compiled=False)
+    _same_columns(m.columns(ev_c.evaluations), m.columns(ev_p.evaluations))
+    for name in ("gravity", "rig_load"):
+        a, b = ev_c.evaluations[name], ev_p.evaluations[name]
+        assert np.allclose(a.generalized_force, b.generalized_force, rtol=1e-12, atol=1e-12)
+        assert np.allclose(a.point, b.point) and np.allclose(a.force, b.force)
+
+
+def test_newton_takes_the_outputs_of_its_last_evaluation(iknee, solved, monkeypatch):
+    """After convergence the outputs come from the kernels' buffers: no evaluation after the last
+    Newton point (the elements' methods are not called at all in a warm solve)."""
+    from knee3d.model import KneeModel
+    data = iknee.create_data()
+    task = IsometricTask("extension")
+    solve_isometric(iknee, task, solved.flexion_rad, solved.z, data=data)
+    calls = {"elements": 0, "compiled": 0}
+    real_c = KneeModel.assemble_compiled
+
+    def counting(self, *a, **k):
+        calls["compiled"] += 1
+        return real_c(self, *a, **k)
+
+    def elements(self, *a, **k):
+        calls["elements"] += 1
+        raise AssertionError("the elements' methods were called")
+
+    monkeypatch.setattr(KneeModel, "assemble_compiled", counting)
+    monkeypatch.setattr(KneeModel, "assemble", elements)
+    z0 = solved.z + np.r_[np.full(5, 1e-4), np.zeros(10)]
+    res = solve_isometric(iknee, task, solved.flexion_rad, z0, data=data, activation=solved.state.activation)
+    assert res.converged and res.state is not None
+    assert calls["elements"] == 0 and calls["compiled"] == res.iterations + 1
