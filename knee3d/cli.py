@@ -2,58 +2,81 @@
 calibrate-ligaments | lump-ligaments`` here, ``view`` (``cli_view``) and ``sensitivity``
 (``cli_sensitivity``) in modules of their own; :func:`build_parser` assembles them, :func:`main` runs one.
 
-Exit status (``cli_common``): 0 success; 1 a knee3d error (bad parameter file, angle out of range, ...),
-with the message on stderr; 3 the command finished but some angle did not converge (those rows say
-``converged=false`` with their diagnostics).
+Every command checks its whole input before it solves anything: the angles against the range its model
+covers, the numbers, the input files (read and validated), the outputs (a file where a folder is
+expected, or the reverse, is refused; an existing output file is overwritten only with ``--force``).
+
+Exit status (``cli_common``): 0 success; 1 input refused (one line on stderr naming the option or file);
+2 a command line that does not parse; 3 the command finished but some angle did not converge (those
+rows say ``converged=false`` with their diagnostics); 130 interrupted.
 """
 
 from __future__ import annotations
 
-import argparse
 import sys
 from pathlib import Path
 
 import numpy as np
 
 from . import cli_sensitivity, cli_view
-from .cli_common import (COCONTRACTION, EXIT_ERROR, EXIT_NOT_CONVERGED, EXIT_OK, GRAVITY, PARAMS, PRELOAD,
-                         TORQUE_TARGETS, add_angles, add_isometric_options, add_out, add_passive_options, add_task,
-                         counter, isometric_knee, parse_angles, passive_conditions, passive_knee, progress)
+from .cli_common import (COCONTRACTION, EXIT_ERROR, EXIT_INTERRUPTED, EXIT_NOT_CONVERGED, EXIT_OK, EXIT_USAGE,
+                         GRAVITY, ISOMETRIC_KERNELS, PARAMS, PASSIVE_KERNELS, PRELOAD, TORQUE_TARGETS, Parser,
+                         Reporter, add_flexion, add_isometric_options, add_out, add_passive_options, add_run_options,
+                         add_task, attach_negative_values, check_number, check_out_file, check_out_folder,
+                         describe_angles, isometric_inputs, isometric_knee, isometric_range, load_input, make_folder,
+                         parse_angles, passive_conditions, passive_range)
 from .errors import Knee3dError
 
 # parse_angles and the exit codes are re-exported: ``from knee3d.cli import main, parse_angles``
-__all__ = ["EXIT_ERROR", "EXIT_NOT_CONVERGED", "EXIT_OK", "build_parser", "main", "parse_angles"]
+__all__ = ["EXIT_ERROR", "EXIT_NOT_CONVERGED", "EXIT_OK", "EXIT_USAGE", "build_parser", "main", "parse_angles"]
+
+
+def _passive_params(args):
+    from .parameters import load_parameters
+    return load_input("--params", args.params, load_parameters)
 
 
 def cmd_passive(args) -> int:
-    from .experiments.passive import check_flexion_angles, passive_path
+    from .equilibrium import PassiveKnee
+    from .experiments.passive import passive_path
     from .outputs.plots import plot_passive
     from .outputs.tables import state_columns, write_csv
-    angles = check_flexion_angles(parse_angles(args.flexion))
+    rep = args.reporter
+    angles = passive_range(args)
+    out = check_out_folder("--out", args.out, ["passive.csv", "passive.png"], args.force)
     conditions = passive_conditions(args)
-    knee = passive_knee(args)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    with progress(len(angles), "passive path") as cb:
+    params = _passive_params(args)
+    make_folder("--out", out)
+    rep.kernels(PASSIVE_KERNELS)
+    knee = PassiveKnee(params)
+    with rep.phase(f"passive path {describe_angles(angles)}", len(angles)) as cb:
         sweep = passive_path(knee, angles, conditions, progress=cb)
     rows = [state_columns(knee, r) for r in sweep.results]
     csv_path = write_csv(rows, out / "passive.csv")
     png = plot_passive(rows, out / "passive.png")
-    return _summary([r.converged for r in sweep.results], angles, [csv_path, png], {"passive": rows})
+    return _summary(rep, [r.converged for r in sweep.results], angles, [csv_path, png], {"passive": rows})
 
 
 def cmd_laxity(args) -> int:
+    from .equilibrium import PassiveKnee
     from .experiments.calibration import load_laxity_targets
-    from .experiments.passive import check_flexion_angles, laxity
+    from .experiments.passive import laxity, passive_path
     from .outputs.plots import plot_laxity
     from .outputs.tables import state_columns, write_csv
-    angles = check_flexion_angles(parse_angles(args.flexion))
+    rep = args.reporter
+    angles = passive_range(args)
+    check_number("--load", args.load, low=0.0)
+    names = [f"laxity-{args.test}.csv", f"laxity-{args.test}.png"]
+    out = check_out_folder("--out", args.out, names, args.force)
     conditions = passive_conditions(args)
-    knee = passive_knee(args)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    from .experiments.passive import passive_path
-    with progress(2 * len(angles), f"{args.test} laxity") as cb:
+    params = _passive_params(args)
+    targets = load_input("--data", args.data, load_laxity_targets)
+    make_folder("--out", out)
+    rep.kernels(PASSIVE_KERNELS)
+    knee = PassiveKnee(params)
+    unit = "N m" if args.test in ("varus", "valgus", "internal", "external") else "N"
+    with rep.phase(f"{args.test} laxity, {args.load:g} {unit}, {describe_angles(angles)} (unloaded and loaded)",
+                   2 * len(angles)) as cb:
         unloaded = passive_path(knee, angles, conditions, progress=cb)
         res = laxity(knee, args.test, args.load, angles, conditions, progress=cb, unloaded=unloaded)
     rows = []
@@ -66,117 +89,131 @@ def cmd_laxity(args) -> int:
                 row[k] = v
         row["unloaded_residual_norm"] = u.residual_norm
         rows.append(row)
-    csv_path = write_csv(rows, out / f"laxity-{args.test}.csv")
-    targets = load_laxity_targets(args.data)
-    png = plot_laxity(res, out / f"laxity-{args.test}.png", targets, knee.ligaments.names)
-    return _summary([r["converged"] for r in rows], angles, [csv_path, png], {f"{args.test} laxity": rows})
+    csv_path = write_csv(rows, out / names[0])
+    png = plot_laxity(res, out / names[1], targets, knee.ligaments.names)
+    return _summary(rep, [r["converged"] for r in rows], angles, [csv_path, png], {f"{args.test} laxity": rows})
 
 
 def cmd_calibrate(args) -> int:
+    from .equilibrium import PassiveKnee
     from .experiments.calibration import (calibrate_ligaments, calibrated_header, calibrated_sources,
-                                          calibration_report, default_laxity_data_path,
+                                          calibration_report, default_fit_tests, default_laxity_data_path,
                                           load_laxity_targets, model_laxities)
+    from .experiments.restraints import roles_report
     from .outputs.plots import plot_calibration
     from .parameters import base_parameter_path, load_parameters, save_parameters
-    params = load_parameters(args.params or base_parameter_path())
+    rep = args.reporter
+    out = check_out_file("--out", args.out, (".report.md", ".report.png"), args.force)
+    check_number("--prior-sigma", args.prior_sigma, low=0.0, low_open=True)
+    check_number("--prior-weight", args.prior_weight, low=0.0)
+    check_number("--max-evaluations", args.max_evaluations, low=1, integer=True)
+    conditions = passive_conditions(args)
+    params = load_input("--params", args.params or base_parameter_path(), load_parameters)
     data = args.data or default_laxity_data_path()
-    from .experiments.calibration import default_fit_tests
     tests = default_fit_tests(params) if args.tests == "auto" else [t.strip() for t in args.tests.split(",") if t.strip()]
-    targets = load_laxity_targets(data, tests=tests)
-    everything = load_laxity_targets(data)
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    if not (args.prior_sigma > 0 and args.prior_weight >= 0):
-        raise Knee3dError("--prior-sigma must be > 0 and --prior-weight >= 0")
-    with counter("calibrating (laxity-set evaluations)") as cb:
-        res = calibrate_ligaments(params, targets, passive_conditions(args), fit_stiffness=args.fit_stiffness,
+    if not tests:
+        raise Knee3dError("--tests is empty: name laxity tests, comma separated, or auto")
+    targets = load_input("--data", data, load_laxity_targets, tests=tests)
+    everything = load_input("--data", data, load_laxity_targets)
+    make_folder("--out", out.parent)
+    rep.kernels(PASSIVE_KERNELS)
+    with rep.phase(f"calibrating {len(targets)} laxity targets (laxity-set evaluations)") as cb:
+        res = calibrate_ligaments(params, targets, conditions, fit_stiffness=args.fit_stiffness,
                                   prior_sigma=args.prior_sigma, prior_weight=args.prior_weight,
                                   max_evaluations=args.max_evaluations, progress=cb)
     save_parameters(res.params, out, calibrated_header(res, str(data)), calibrated_sources(res))
     report = out.with_suffix(".report.md")
     # predictions for every target in the file, fitted or not
-    pred_before, _ = model_laxities(res.initial, everything, passive_conditions(args))
-    pred_after, _ = model_laxities(res.params, everything, passive_conditions(args))
-    from .equilibrium import PassiveKnee
-    from .experiments.restraints import roles_report
+    with rep.phase(f"the laxities of all {len(everything)} targets, before and after the fit"):
+        pred_before, _ = model_laxities(res.initial, everything, conditions)
+        pred_after, _ = model_laxities(res.params, everything, conditions)
     report.write_text(calibration_report(res, out.name, Path(data).name, everything, pred_before, pred_after)
                       + "\n## What each bundle does (the fitted knee)\n\n" + roles_report(PassiveKnee(res.params)))
     plot_calibration(res, out.with_suffix(".report.png"), everything, pred_before, pred_after)
-    print(f"wrote {out}, {report} and {out.with_suffix('.report.png')}")
+    rep.info(f"wrote {out}, {report} and {out.with_suffix('.report.png')}")
     print(f"normalized RMS laxity error: {res.rms_normalized(res.model_before):.3f} -> "
           f"{res.rms_normalized(res.model_after):.3f}; {res.message}")
     return EXIT_OK if res.success else EXIT_NOT_CONVERGED
 
 
-def _run_sweep(knee, task_name, angles, cocontraction=0.0):
+def _run_sweep(rep, knee, task_name, angles, cocontraction=0.0):
     from .experiments.isometric import isometric_sweep
     from .isometric import IsometricTask
     from .outputs.tables import isometric_columns
     task = IsometricTask(task_name, cocontraction)
-    with progress(len(angles), f"{task_name} sweep") as cb:
+    with rep.phase(f"{task_name} sweep {describe_angles(angles)}", len(angles)) as cb:
         sweep = isometric_sweep(knee, task, angles, progress=cb)
     return [isometric_columns(knee, r) for r in sweep.results]
 
 
 def cmd_sweep(args) -> int:
-    from .experiments.passive import check_flexion_angles
     from .outputs.tables import write_csv
-    angles = check_flexion_angles(parse_angles(args.angles))
-    knee = isometric_knee(args)
-    rows = _run_sweep(knee, args.task, angles, args.cocontraction)
-    path = write_csv(rows, Path(args.out) / f"{args.task}.csv")
-    return _summary([r["converged"] for r in rows], angles, [path], {args.task: rows})
+    rep = args.reporter
+    angles = isometric_range(args)
+    out = check_out_folder("--out", args.out, [f"{args.task}.csv"], args.force)
+    inputs = isometric_inputs(args)
+    make_folder("--out", out)
+    rep.kernels(ISOMETRIC_KERNELS)
+    knee = isometric_knee(args, inputs)
+    rows = _run_sweep(rep, knee, args.task, angles, args.cocontraction)
+    path = write_csv(rows, out / f"{args.task}.csv")
+    return _summary(rep, [r["converged"] for r in rows], angles, [path], {args.task: rows})
 
 
 def cmd_reproduce(args) -> int:
     from .experiments.isometric import load_torque_targets
-    from .experiments.passive import check_flexion_angles
     from .outputs.plots import plot_sweep_forces, plot_torque
     from .outputs.tables import write_csv
-    angles = check_flexion_angles(parse_angles(args.angles))
-    targets = load_torque_targets(args.targets)
-    knee = isometric_knee(args)
-    out = Path(args.out)
+    rep = args.reporter
+    angles = isometric_range(args)
+    names = ["extension.csv", "flexion.csv", "torque-angle.png", "forces.png"]
+    out = check_out_folder("--out", args.out, names, args.force)
+    targets = load_input("--targets", args.targets, load_torque_targets)
+    inputs = isometric_inputs(args)
+    make_folder("--out", out)
+    rep.kernels(ISOMETRIC_KERNELS)
+    knee = isometric_knee(args, inputs)
     tables, paths, conv = {}, [], []
     for task in ("extension", "flexion"):
-        rows = _run_sweep(knee, task, angles)
+        rows = _run_sweep(rep, knee, task, angles)
         tables[task] = rows
         paths.append(write_csv(rows, out / f"{task}.csv"))
         conv += [r["converged"] for r in rows]
     paths.append(plot_torque(tables, targets, out / "torque-angle.png"))
     paths.append(plot_sweep_forces(tables, out / "forces.png"))
-    return _summary(conv, np.concatenate([angles, angles]), paths, tables)
+    return _summary(rep, conv, np.concatenate([angles, angles]), paths, tables)
 
 
 def cmd_calibrate_muscles(args) -> int:
-    from .experiments.isometric import default_torque_targets_path, load_torque_targets
-    from .experiments.muscle_calibration import (calibrate_muscles, muscle_calibration_report,
+    from .experiments.isometric import default_torque_targets_path, isometric_sweep, load_torque_targets
+    from .experiments.muscle_calibration import (agonist_activity, calibrate_muscles, muscle_calibration_report,
                                                  write_calibrated_muscles)
-    from .experiments.passive import check_flexion_angles
-    from .muscle_parameters import base_muscle_file, load_muscle_set
+    from .isometric import IsometricKnee, IsometricTask
+    from .muscle_parameters import base_muscle_file
     from .outputs.plots import plot_muscle_calibration
-    from .parameters import load_parameters
-    from .patellofemoral import load_patellofemoral
-    angles = check_flexion_angles(parse_angles(args.angles))
+    rep = args.reporter
+    angles = isometric_range(args)
+    out = check_out_file("--out", args.out, (".report.md", ".report.png"), args.force)
+    check_number("--max-evaluations", args.max_evaluations, low=1, integer=True)
     data = args.targets or default_torque_targets_path()
-    targets = load_torque_targets(data)
+    targets = load_input("--targets", data, load_torque_targets)
     start = args.muscles or base_muscle_file()
-    params, muscles, pf = load_parameters(args.params), load_muscle_set(start), load_patellofemoral(args.patellofemoral)
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    with counter("calibrating muscles (sweep pairs)") as cb:
+    args.muscles = start
+    params, muscles, pf = isometric_inputs(args)
+    make_folder("--out", out.parent)
+    rep.kernels(ISOMETRIC_KERNELS)
+    with rep.phase(f"calibrating muscles at {describe_angles(angles)} (pairs of sweeps)") as cb:
         res = calibrate_muscles(params, muscles, pf, targets, angles, max_evaluations=args.max_evaluations,
                                 progress=cb)
     write_calibrated_muscles(res, start, out, Path(data).name)
-    from .experiments.isometric import isometric_sweep
-    from .experiments.muscle_calibration import agonist_activity
-    from .isometric import IsometricKnee, IsometricTask
     knee = IsometricKnee(params, res.muscle_set, pf)
-    activity = agonist_activity(knee, {t: isometric_sweep(knee, IsometricTask(t), angles) for t in ("extension", "flexion")})
+    with rep.phase("both sweeps of the fitted muscles", 2 * len(angles)) as cb:
+        sweeps = {t: isometric_sweep(knee, IsometricTask(t), angles, progress=cb) for t in ("extension", "flexion")}
+    activity = agonist_activity(knee, sweeps)
     report = out.with_suffix(".report.md")
     report.write_text(muscle_calibration_report(res, out.name, Path(data).name, activity))
     plot_muscle_calibration(res, out.with_suffix(".report.png"))
-    print(f"wrote {out}, {report} and {out.with_suffix('.report.png')}")
+    rep.info(f"wrote {out}, {report} and {out.with_suffix('.report.png')}")
     print(f"normalized RMS torque error: {res.rms_normalized(res.before):.3f} -> {res.rms_normalized(res.after):.3f}; "
           f"{res.message}")
     return EXIT_OK if res.success else EXIT_NOT_CONVERGED
@@ -186,15 +223,17 @@ def cmd_lump_ligaments(args) -> int:
     from .experiments.lumping import BUNDLE_SETS, lump_ligaments, lumped_header, lumped_sources, lumping_report
     from .parameters import base_parameter_path, load_parameters, save_parameters
     from .strand_parameters import default_strand_file, load_strands
+    rep = args.reporter
+    out = check_out_file("--out", args.out, (".report.md",), args.force)
+    conditions = passive_conditions(args)
     start = args.params or base_parameter_path()
     strand_file = args.strands or default_strand_file()
-    base, strands = load_parameters(start), load_strands(strand_file)
-    out = Path(args.out)
-    if out.is_dir():
-        raise Knee3dError(f"--out {out}: is a folder; name the parameter file to write")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    with counter("strand knee poses") as cb:
-        res = lump_ligaments(base, strands, BUNDLE_SETS[args.bundles], passive_conditions(args), progress=cb)
+    base = load_input("--params", start, load_parameters)
+    strands = load_input("--strands", strand_file, load_strands)
+    make_folder("--out", out.parent)
+    rep.kernels(PASSIVE_KERNELS)
+    with rep.phase("strand knee poses") as cb:
+        res = lump_ligaments(base, strands, BUNDLE_SETS[args.bundles], conditions, progress=cb)
     save_parameters(res.params, out, lumped_header(res, str(start), str(strand_file)), lumped_sources(res))
     report = out.with_suffix(".report.md")
     report.write_text(lumping_report(res, out.name))
@@ -202,17 +241,18 @@ def cmd_lump_ligaments(args) -> int:
     return EXIT_OK
 
 
-def _summary(converged, angles, paths, tables=None) -> int:
-    """Print what was written and how many angles converged; warn (stderr) about the rows of
-    ``tables`` ({name: rows}) outside a law's validity range (their ``validity`` column)."""
+def _summary(rep, converged, angles, paths, tables=None) -> int:
+    """Print what was written (unless quiet) and, last, how many angles converged; warn (stderr) about
+    the rows of ``tables`` ({name: rows}) outside a law's validity range (their ``validity`` column).
+    Returns the exit status: 3 if some angle did not converge."""
     from .experiments.validity import validity_summary
     n_ok = int(np.sum(converged))
     for p in paths:
-        print(f"wrote {p}")
-    print(f"{n_ok} of {len(angles)} angles converged")
+        rep.info(f"wrote {p}")
     for name, rows in (tables or {}).items():
         for line in validity_summary(rows):
             print(f"warning: {name}: {line} (see the validity column)", file=sys.stderr)
+    print(f"{n_ok} of {len(angles)} angles converged")
     if n_ok < len(angles):
         bad = [f"{a:g}" for a, c in zip(angles, converged) if not c]
         print(f"not converged at {', '.join(bad)} deg (see the converged/status columns)", file=sys.stderr)
@@ -220,77 +260,112 @@ def _summary(converged, angles, paths, tables=None) -> int:
     return EXIT_OK
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="knee3d", description="3-D musculoskeletal knee model (after Kim 1998)")
-    sub = p.add_subparsers(dest="command", required=True)
+def _command(sub, name: str, help: str, description: str | None = None):
+    """A sub-command's parser: ``help`` in the command list, ``description`` (default ``help``) on top of
+    its own help."""
+    return sub.add_parser(name, help=help, description=description or help[0].upper() + help[1:] + ".")
 
-    sp = sub.add_parser("passive", help="passive path (unloaded knee under the preload) over flexion")
-    add_angles(sp, "0:120:5", "angles in deg, start:stop:step (default 0:120:5)", flag="--flexion")
+
+def build_parser() -> Parser:
+    """The knee3d argument parser: every sub-command, every option with its help and default."""
+    from . import __version__
+    from .experiments.lumping import BUNDLE_SETS
+    from .experiments.passive import LAXITY_TESTS
+    p = Parser(prog="knee3d", description="3-D musculoskeletal knee model (after Kim 1998): passive path, laxity "
+               "tests, isometric torque sweeps, calibrations, sensitivity studies and a 3-D viewer. Angles are "
+               "in deg, forces in N, moments in N m, lengths in m (--pad-distance) or as the option says.",
+               epilog="exit status: 0 success; 1 input refused (one line naming the option or file, before any "
+                      "solve); 2 a command line that does not parse; 3 some angle (sample, fit) did not converge; "
+                      "130 interrupted")
+    p.add_argument("--version", action="version", version=f"knee3d {__version__}",
+                   help="print the version (knee3d X.Y.Z) and exit")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND",
+                           help="the command to run (knee3d COMMAND --help for its options)")
+
+    sp = _command(sub, "passive", "passive path (unloaded knee under the preload) over flexion")
+    add_flexion(sp, "0:120:5")
     add_out(sp, "output folder (passive.csv, passive.png)")
     add_passive_options(sp)
+    add_run_options(sp)
     sp.set_defaults(func=cmd_passive)
 
-    from .experiments.passive import LAXITY_TESTS
-    sp = sub.add_parser("laxity", help="in vitro style laxity test over flexion")
-    sp.add_argument("--test", required=True, choices=list(LAXITY_TESTS))
-    sp.add_argument("--load", required=True, type=float, help="load magnitude: N for drawer tests, N m for rotations")
-    add_angles(sp, "0:90:15", flag="--flexion")
+    sp = _command(sub, "laxity", "in vitro style laxity test over flexion")
+    sp.add_argument("--test", required=True, choices=list(LAXITY_TESTS),
+                    help="laxity test: anterior/posterior drawer (load in N), varus/valgus or internal/external "
+                         "rotation (load in N m) (required)")
+    sp.add_argument("--load", required=True, type=float, metavar="LOAD",
+                    help="load magnitude, >= 0: N for drawer tests, N m for rotations; its direction comes from "
+                         "--test (required)")
+    add_flexion(sp, "0:90:15")
     add_out(sp, "output folder (laxity-<test>.csv and .png)")
-    sp.add_argument("--data", default=None, help="laxity data CSV for the plot (default: the packaged copy)")
+    sp.add_argument("--data", default=None, metavar="CSV",
+                    help="laxity data CSV for the plot (default: the packaged copy of the pooled cadaver data)")
     add_passive_options(sp)
+    add_run_options(sp)
     sp.set_defaults(func=cmd_laxity)
 
-    sp = sub.add_parser("sweep", help="maximum isometric extension or flexion over flexion angles")
+    sp = _command(sub, "sweep", "maximum isometric extension or flexion over flexion angles")
     add_task(sp)
-    add_angles(sp, "0:90:5")
+    add_flexion(sp, "0:90:5")
     add_out(sp, "output folder (<task>.csv)")
     COCONTRACTION.add(sp)
     add_isometric_options(sp)
+    add_run_options(sp)
     sp.set_defaults(func=cmd_sweep)
 
-    sp = sub.add_parser("reproduce", help="the main job: both isometric sweeps, tables and figures")
-    add_out(sp, "output folder (default results)", default="results")
-    add_angles(sp, "0:90:5")
+    sp = _command(sub, "reproduce", "the main job: both isometric sweeps, tables and figures")
+    add_out(sp, "output folder (extension.csv, flexion.csv, torque-angle.png, forces.png)", default="results")
+    add_flexion(sp, "0:90:5")
     TORQUE_TARGETS.add(sp)
     add_isometric_options(sp)
+    add_run_options(sp)
     sp.set_defaults(func=cmd_reproduce)
 
-    sp = sub.add_parser("calibrate-muscles", help="fit muscle force scales and tendon slack lengths to torque data")
-    add_out(sp, "muscle TOML to write (plus .report.md and .report.png)")
-    add_angles(sp, "0:90:5", "sweep angles of the fit, deg (default 0:90:5, the grid of reproduce)")
+    sp = _command(sub, "calibrate-muscles", "fit muscle force scales and tendon slack lengths to torque data")
+    add_out(sp, "muscle TOML to write (plus .report.md and .report.png beside it)")
+    add_flexion(sp, "0:90:5", "sweep angles of the fit, deg (the grid of reproduce)")
     TORQUE_TARGETS.add(sp)
-    sp.add_argument("--max-evaluations", type=int, default=120, help="limit on Levenberg-Marquardt trial evaluations "
-                    "(each: both sweeps), after the start grid")
+    sp.add_argument("--max-evaluations", type=int, default=120, metavar="N",
+                    help="limit on Levenberg-Marquardt trial evaluations (each: both sweeps), after the start grid "
+                         "(default %(default)s)")
     add_isometric_options(sp, "the uncalibrated Lenhart 2015 base, the start of the fit")
+    add_run_options(sp)
     sp.set_defaults(func=cmd_calibrate_muscles)
 
-    sp = sub.add_parser("calibrate-ligaments", help="fit ligament reference strains to laxity data")
+    sp = _command(sub, "calibrate-ligaments", "fit ligament reference strains to laxity data")
     PARAMS.add(sp, help="starting parameter file (default: the packaged uncalibrated base)")
-    sp.add_argument("--data", default=None, help="laxity data CSV (default: the packaged copy of the pooled cadaver data)")
-    add_out(sp, "parameter file to write (plus .report.md and .report.png)")
+    sp.add_argument("--data", default=None, metavar="CSV",
+                    help="laxity data CSV (default: the packaged copy of the pooled cadaver data)")
+    add_out(sp, "parameter file to write (plus .report.md and .report.png beside it)")
     sp.add_argument("--fit-stiffness", action="store_true", help="also fit one stiffness scale per ligament group")
-    sp.add_argument("--tests", default="auto",
-                    help="laxity tests to fit, comma separated (default auto: all but external rotation, and external "
-                         "rotation too for a knee with the posterolateral corner PFL; docs/laxity.md)")
-    sp.add_argument("--max-evaluations", type=int, default=400, help="limit on laxity-set evaluations")
-    sp.add_argument("--prior-sigma", type=float, default=0.02,
-                    help="strain deviation from the starting reference strain that costs as much as one target spread")
-    sp.add_argument("--prior-weight", type=float, default=1.0, help="weight of that prior (0 switches it off)")
-    PRELOAD.add(sp, help="compressive preload, N (default 20)")
-    GRAVITY.add(sp, help="gravity on the shank during the laxity tests")
+    sp.add_argument("--tests", default="auto", metavar="TESTS",
+                    help="laxity tests to fit, comma separated (default %(default)s: all but external rotation, and "
+                         "external rotation too for a knee with the posterolateral corner PFL; docs/laxity.md)")
+    sp.add_argument("--max-evaluations", type=int, default=400, metavar="N",
+                    help="limit on laxity-set evaluations (default %(default)s)")
+    sp.add_argument("--prior-sigma", type=float, default=0.02, metavar="STRAIN",
+                    help="strain deviation from the starting reference strain that costs as much as one target "
+                         "spread, > 0 (default %(default)s)")
+    sp.add_argument("--prior-weight", type=float, default=1.0, metavar="W",
+                    help="weight of that prior, >= 0 (0 switches it off; default %(default)s)")
+    PRELOAD.add(sp)
+    GRAVITY.add(sp, help="gravity on the shank during the laxity tests; off by default")
+    add_run_options(sp)
     sp.set_defaults(func=cmd_calibrate)
 
-    from .experiments.lumping import BUNDLE_SETS
-    sp = sub.add_parser("lump-ligaments", help="lump the source's ligament strands into bundles (fit slack length "
-                        "and stiffness to the strands' summed force)")
+    sp = _command(sub, "lump-ligaments", "lump the source's ligament strands into bundles (fit slack length "
+                  "and stiffness to the strands' summed force)")
     sp.add_argument("--bundles", default="kim12", choices=list(BUNDLE_SETS),
-                    help="bundle set: Kim's 12 (default) or the 12 plus the posterolateral corner (PFL)")
+                    help="bundle set: Kim's 12 (kim12) or the 12 plus the posterolateral corner PFL "
+                         "(default %(default)s)")
     PARAMS.add(sp, help="knee file whose contact, surfaces and shank are kept "
                         "(default: the packaged uncalibrated base)")
-    sp.add_argument("--strands", default=None, help="strand TOML (default: the packaged Lenhart 2015 strands)")
-    add_out(sp, "parameter file to write (plus .report.md)")
-    PRELOAD.add(sp, help="compressive preload of the strand knee's poses, N")
-    GRAVITY.add(sp, help="gravity on the shank during those solves")
+    sp.add_argument("--strands", default=None, metavar="TOML",
+                    help="strand TOML (default: the packaged Lenhart 2015 strands)")
+    add_out(sp, "parameter file to write (plus .report.md beside it)")
+    PRELOAD.add(sp, help="compressive preload of the strand knee's poses, N (default %(default)s)")
+    GRAVITY.add(sp, help="gravity on the shank during those solves; off by default")
+    add_run_options(sp)
     sp.set_defaults(func=cmd_lump_ligaments)
 
     cli_view.register(sub)  # commands of their own modules: view, sensitivity
@@ -299,13 +374,23 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    """Run one command (``argv``: its arguments, default ``sys.argv[1:]``); returns the exit status.
+    A user error is one line on stderr, never a traceback."""
+    argv = attach_negative_values(list(sys.argv[1:] if argv is None else argv))
     parser = build_parser()
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # --help and --version (0), or a usage error (2), its line printed
+        return exc.code if isinstance(exc.code, int) else EXIT_USAGE
+    args.reporter = Reporter(args.command, args.quiet)
     try:
         return args.func(args)
     except Knee3dError as exc:
         print(f"knee3d: error: {exc}", file=sys.stderr)
         return EXIT_ERROR
+    except KeyboardInterrupt:
+        print("\nknee3d: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -16,9 +16,14 @@ from pathlib import Path
 
 import numpy as np
 
-from .cli_common import (EXIT_INTERRUPTED, EXIT_NOT_CONVERGED, EXIT_OK, add_angles, add_isometric_options, add_out,
-                         add_task, parse_angles, progress)
+from .cli_common import (EXIT_INTERRUPTED, EXIT_NOT_CONVERGED, EXIT_OK, ISOMETRIC_KERNELS, add_flexion,
+                         add_isometric_options, add_out, add_run_options, add_task, check_number, check_out_folder,
+                         describe_angles, isometric_inputs, isometric_range, load_input)
 from .errors import Knee3dError
+
+LOCAL_FILES = ("local.csv", "tornado.png")
+# what a global study writes in its folder (the study itself, then its analysis)
+STUDY_FILES = ("study.json", "design.csv", "results.csv", "outputs.csv", "indices.csv")
 
 
 def register(sub) -> None:
@@ -27,60 +32,113 @@ def register(sub) -> None:
     sp = sub.add_parser("sensitivity", help="parameter sensitivities: local (implicit function theorem), "
                                             "Morris or Sobol (SALib), serial or on Dask",
                         description="Which parameters drive the outputs of an isometric sweep, and by how much.")
-    sp.add_argument("--space", required=True,
-                    help="parameter space TOML, or a packaged space name (ligaments-contact, muscles)")
-    sp.add_argument("--method", required=True, choices=["local", "morris", "sobol"])
+    sp.add_argument("--space", required=True, metavar="TOML",
+                    help="parameter space TOML, or a packaged space name (ligaments-contact, muscles) (required)")
+    sp.add_argument("--method", required=True, choices=["local", "morris", "sobol"],
+                    help="local derivatives at the nominal knee (implicit function theorem), Morris elementary "
+                         "effects or Sobol indices (required)")
     add_task(sp, default="extension")
-    add_angles(sp, "0:90:10", "flexion angles, deg (default 0:90:10)")
-    sp.add_argument("--outputs", default=DEFAULT_OUTPUTS,
+    add_flexion(sp, "0:90:10", "flexion angles of the sweep, deg")
+    sp.add_argument("--outputs", default=DEFAULT_OUTPUTS, metavar="LIST",
                     help="comma list of COLUMN@ANGLE, max(COLUMN), min(COLUMN), mean(COLUMN) or COLUMN (every "
-                         f"angle), COLUMN any sweep column (default {DEFAULT_OUTPUTS})")
-    sp.add_argument("--samples", type=int, default=None,
+                         "angle), COLUMN any sweep column (default %(default)s)")
+    sp.add_argument("--samples", type=int, default=None, metavar="N",
                     help="morris: trajectories r (r (D+1) solves, default 10); sobol: base sample N, a power of 2 "
                          "(N (D+2) solves, default 64)")
-    add_out(sp, "output folder (rerun with the same folder to resume)")
+    add_out(sp, "output folder (a folder holding the same study is resumed)")
     where = sp.add_mutually_exclusive_group()
-    where.add_argument("--workers", type=int, default=None, help="start a local dask cluster with N worker processes")
-    where.add_argument("--scheduler", default=None, help="address of an existing dask scheduler (tcp://host:port)")
-    sp.add_argument("--seed", type=int, default=0, help="seed of the design (default 0)")
-    sp.add_argument("--levels", type=int, default=4, help="morris grid levels (default 4)")
+    where.add_argument("--workers", type=int, default=None, metavar="N",
+                       help="start a local dask cluster with N worker processes (default: solve in this process)")
+    where.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                       help="address of an existing dask scheduler (tcp://host:port) (default: none)")
+    sp.add_argument("--seed", type=int, default=0, help="seed of the design, >= 0 (default %(default)s)")
+    sp.add_argument("--levels", type=int, default=4,
+                    help="morris grid levels, an even number >= 2 (default %(default)s)")
     sp.add_argument("--second-order", action="store_true", help="sobol: also second-order indices (N (2D+2) solves)")
-    sp.add_argument("--batch-size", type=int, default=1, help="samples per task / per write (default 1)")
+    sp.add_argument("--batch-size", type=int, default=1, metavar="N",
+                    help="samples per task / per write (default %(default)s)")
     sp.add_argument("--on-failure", default="refuse", choices=["refuse", "drop"],
-                    help="outputs with failed samples: refuse to analyse them (default), or drop the Morris "
-                         "trajectories / Saltelli blocks that hold them")
+                    help="outputs with failed samples: refuse to analyse them, or drop the Morris trajectories / "
+                         "Saltelli blocks that hold them (default %(default)s)")
     sp.add_argument("--fd-check", action="store_true",
                     help="local: also finite differences of re-solved equilibria, side by side")
     add_isometric_options(sp)
+    add_run_options(sp)
+    sp.epilog = ("--force: for local, overwrite local.csv and the tornado plots; for morris and sobol, discard "
+                 "another study found in the --out folder (a folder holding the same study is resumed without it)")
     sp.set_defaults(func=cmd_sensitivity)
 
 
+def _spec(args, angles, dimension):
+    """The global study's StudySpec, checked (samples, levels) before any solve."""
+    from .experiments.sensitivity.runner import StudySpec
+    samples = args.samples if args.samples is not None else (10 if args.method == "morris" else 64)
+    spec = StudySpec(args.method, args.task, tuple(float(a) for a in angles), samples, args.seed, args.levels,
+                     args.second_order)
+    spec.check(dimension)
+    return spec
+
+
+def _check_study_folder(out: Path, spec, space, model, force: bool) -> None:
+    """An --out folder holding another study is refused (unless ``force``: its study files go);
+    one holding the same study is resumed."""
+    import json
+
+    from .experiments.sensitivity.runner import study_description, study_key
+    path = out / "study.json"
+    if not path.exists():
+        return
+    desc = study_description(spec, space, model)
+    try:
+        old = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        old = {"unreadable": str(exc)}
+    if old.get("key") == study_key(desc):
+        return
+    if not force:
+        prev = old.get("description", {})
+        diff = [k for k in sorted(set(prev) | set(desc)) if prev.get(k) != desc.get(k)]
+        what = ", ".join(diff) or "model or code version"
+        raise Knee3dError(f"--out {out}: holds a different study (differs in: {what}); nothing was reused or "
+                          "overwritten: use another --out folder, or --force to discard that study")
+    for name in STUDY_FILES:
+        (out / name).unlink(missing_ok=True)
+
+
 def cmd_sensitivity(args) -> int:
-    from .experiments.isometric import MAX_FLEXION_DEG
-    from .experiments.passive import check_flexion_angles
     from .experiments.sensitivity.model import ModelParameters
     from .experiments.sensitivity.outputs import parse_outputs
     from .experiments.sensitivity.solve import nominal_solution
     from .experiments.sensitivity.space import load_space
 
-    angles = check_flexion_angles(parse_angles(args.angles))
-    if angles.max() > MAX_FLEXION_DEG:
-        raise Knee3dError(f"isometric sweeps cover 0-{MAX_FLEXION_DEG:g} deg; got {angles.max():g} deg")
-    if args.method == "local" and (args.workers is not None or args.scheduler is not None or args.samples is not None):
+    rep = args.reporter
+    angles = isometric_range(args)
+    local = args.method == "local"
+    if local and (args.workers is not None or args.scheduler is not None or args.samples is not None):
         raise Knee3dError("--samples, --workers and --scheduler belong to morris and sobol; local sensitivities "
                           "take one nominal solve per angle plus residual evaluations and run in this process")
-    model = ModelParameters.load(args.params, args.muscles, args.patellofemoral, args.pad_distance)
-    space = load_space(args.space, model)
-    out = Path(args.out)
+    check_number("--workers", args.workers, low=1, integer=True)
+    check_number("--batch-size", args.batch_size, low=1, integer=True)
+    check_number("--seed", args.seed, low=0, integer=True)
+    out = check_out_folder("--out", args.out, LOCAL_FILES if local else (), args.force)
+    params, muscles, pf = isometric_inputs(args)
+    model = ModelParameters(params, muscles, pf, float(args.pad_distance))
+    space = load_input("--space", args.space, load_space, model)
+    spec = None
+    if not local:
+        spec = _spec(args, angles, space.dimension)
+        _check_study_folder(out, spec, space, model, args.force)
     try:
-        with progress(len(angles), f"nominal {args.task} sweep") as cb:
+        rep.kernels(ISOMETRIC_KERNELS)
+        with rep.phase(f"nominal {args.task} sweep {describe_angles(angles)}", len(angles)) as cb:
             nominal = nominal_solution(model, args.task, angles, progress=cb)
+        # the output columns are those of a solved state: checked after the nominal sweep, before any sample
         outputs = parse_outputs(args.outputs, angles, nominal.output_columns)
-        if args.method == "local":
+        if local:
             return _local(args, model, space, nominal, outputs, out)
-        return _global(args, model, space, nominal, outputs, out)
+        return _global(args, model, space, spec, nominal, outputs, out)
     except KeyboardInterrupt:
-        if args.method == "local":
+        if local:
             print("\ninterrupted", file=sys.stderr)
         else:
             done = _count_done(out, len(angles))
@@ -93,17 +151,18 @@ def _local(args, model, space, nominal, outputs, out):
     from .experiments.sensitivity.local import fd_sensitivities, local_sensitivities, local_table
     from .outputs.sensitivity_plots import plot_tornado
     from .outputs.tables import write_csv
+    rep = args.reporter
     out.mkdir(parents=True, exist_ok=True)
-    with progress(space.dimension, "local sensitivities (parameters)") as cb:
+    with rep.phase(f"local sensitivities to {space.dimension} parameters", space.dimension, "parameter") as cb:
         ls = local_sensitivities(model, space, nominal, progress=cb)
     fd = None
     if args.fd_check:
-        with progress(space.dimension, "finite differences of re-solved equilibria") as cb:
+        with rep.phase("finite differences of re-solved equilibria", space.dimension, "parameter") as cb:
             fd = fd_sensitivities(model, space, nominal, progress=cb)
     rows = local_table(ls, outputs, fd)
     paths = [write_csv(rows, out / "local.csv")] + plot_tornado(rows, out / "tornado")
     for p in paths:
-        print(f"wrote {p}")
+        rep.info(f"wrote {p}")
     n_a = len(nominal.angles_deg)
     print(f"local sensitivities of {len(outputs)} output(s) to {space.dimension} parameters at {n_a} angle(s): "
           f"{ls.seconds:.2f} s (implicit function theorem, {ls.evaluations} residual evaluations)")
@@ -119,22 +178,22 @@ def _local(args, model, space, nominal, outputs, out):
     return EXIT_OK
 
 
-def _global(args, model, space, nominal, outputs, out):
+def _global(args, model, space, spec, nominal, outputs, out):
     from .experiments.sensitivity import global_
-    from .experiments.sensitivity.runner import StudySpec, run_study
+    from .experiments.sensitivity.runner import run_study
     from .outputs.sensitivity_plots import plot_morris, plot_sobol
     from .outputs.tables import write_csv
-    samples = args.samples if args.samples is not None else (10 if args.method == "morris" else 64)
-    spec = StudySpec(args.method, args.task, tuple(float(a) for a in nominal.angles_deg), samples, args.seed,
-                     args.levels, args.second_order)
-    n = global_.n_samples(args.method, space.dimension, samples, args.second_order)
+    rep = args.reporter
+    n = global_.n_samples(args.method, space.dimension, spec.samples, args.second_order)
     where = (f"{args.workers} local dask worker(s)" if args.workers else
              f"the dask scheduler at {args.scheduler}" if args.scheduler else "this process")
-    print(f"{args.method}: {space.dimension} parameters, {n} samples x {len(nominal.angles_deg)} angles on {where}")
-    run = run_study(model, space, spec, out, workers=args.workers, scheduler=args.scheduler,
-                    batch_size=args.batch_size, nominal=nominal)
+    rep.info(f"{args.method}: {space.dimension} parameters, {n} samples x {len(nominal.angles_deg)} angles on {where}")
+    # run_study draws its own bar on a terminal; off one, the phase's start and end lines
+    with rep.phase(f"{args.method} samples ({n})", n, "sample", bar=False):
+        run = run_study(model, space, spec, out, workers=args.workers, scheduler=args.scheduler,
+                        batch_size=args.batch_size, nominal=nominal, progress=not rep.quiet)
     for note in run.notes:
-        print(note)
+        rep.info(note)
     solves = run.computed * len(nominal.angles_deg)
     rate = f", {solves / run.seconds:.1f} solves/s" if run.computed and run.seconds > 0 else ""
     print(f"solved {run.computed} sample(s) ({solves} equilibria) in {run.seconds:.1f} s{rate}; "
@@ -152,7 +211,7 @@ def _global(args, model, space, nominal, outputs, out):
     paths = [write_csv(table, out / "outputs.csv"), write_csv(rows, out / "indices.csv")]
     paths += (plot_morris if args.method == "morris" else plot_sobol)(rows, out / args.method)
     for p in paths:
-        print(f"wrote {p}")
+        rep.info(f"wrote {p}")
     _print_top(rows, "mu_star" if args.method == "morris" else "ST", "mu*" if args.method == "morris" else "ST")
     code = EXIT_OK
     if failed:
