@@ -99,6 +99,7 @@ def cmd_calibrate(args) -> int:
     from .experiments.calibration import (calibrate_ligaments, calibrated_header, calibrated_sources,
                                           calibration_report, default_fit_tests, default_laxity_data_path,
                                           load_laxity_targets, model_laxities)
+    from .experiments.passive import LAXITY_TESTS
     from .experiments.restraints import roles_report
     from .outputs.plots import plot_calibration
     from .parameters import base_parameter_path, load_parameters, save_parameters
@@ -113,6 +114,9 @@ def cmd_calibrate(args) -> int:
     tests = default_fit_tests(params) if args.tests == "auto" else [t.strip() for t in args.tests.split(",") if t.strip()]
     if not tests:
         raise Knee3dError("--tests is empty: name laxity tests, comma separated, or auto")
+    unknown = [t for t in tests if t not in LAXITY_TESTS]
+    if unknown:
+        raise Knee3dError(f"--tests: unknown laxity test {unknown[0]!r}; valid tests: {', '.join(LAXITY_TESTS)}")
     targets = load_input("--data", data, load_laxity_targets, tests=tests)
     everything = load_input("--data", data, load_laxity_targets)
     make_folder("--out", out.parent)

@@ -123,9 +123,10 @@ def describe_angles(angles) -> str:
         return f"{a[0]:g} deg"
     d = np.diff(a)
     span = f"{a[0]:g}-{a[-1]:g} deg"
-    if a.size >= 3 and np.all(d > 0) and np.allclose(d[:-1], d[0]):
-        last = "" if np.isclose(d[-1], d[0]) else f", last step {d[-1]:g}"
-        return f"{span}, step {d[0]:g}{last} ({a.size} angles)"
+    if a.size >= 3 and d[0] > 0 and np.allclose(d, d[0]):
+        return f"{span}, step {d[0]:g} ({a.size} angles)"
+    if a.size >= 4 and d[0] > 0 and np.allclose(d[:-1], d[0]) and 0 < d[-1] < d[0]:  # a range's shorter last step
+        return f"{span}, step {d[0]:g}, last step {d[-1]:g} ({a.size} angles)"
     if a.size <= 6:
         return ", ".join(f"{x:g}" for x in a) + " deg"
     return f"{a.size} angles from {a[0]:g} to {a[-1]:g} deg"
