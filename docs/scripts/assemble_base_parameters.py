@@ -8,7 +8,7 @@ It reads ``knee-parameters.json`` (ligaments lumped from Lenhart et al. 2015 int
 bundles, cartilage constants, femoral condyle ellipsoids, plateau centroids) and
 ``opensim/lenhart2015.osim`` (shank + foot masses). The package never reads these at run time.
 Then ``knee3d calibrate-ligaments --params knee3d/data/lenhart2015-base.toml --out
-knee3d/data/default.toml`` makes the shipped default.
+knee3d/data/default.toml --force`` makes the shipped default.
 """
 
 import json
