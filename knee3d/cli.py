@@ -111,7 +111,8 @@ def cmd_calibrate(args) -> int:
     conditions = passive_conditions(args)
     params = load_input("--params", args.params or base_parameter_path(), load_parameters)
     data = args.data or default_laxity_data_path()
-    tests = default_fit_tests(params) if args.tests == "auto" else [t.strip() for t in args.tests.split(",") if t.strip()]
+    tests = (default_fit_tests(params) if args.tests == "auto"
+             else [t.strip() for t in args.tests.split(",") if t.strip()])
     if not tests:
         raise Knee3dError("--tests is empty: name laxity tests, comma separated, or auto")
     unknown = [t for t in tests if t not in LAXITY_TESTS]
@@ -287,7 +288,7 @@ def build_parser() -> Parser:
                            help="the command to run (knee3d COMMAND --help for its options)")
 
     sp = _command(sub, "passive", "passive path (unloaded knee under the preload) over flexion")
-    add_flexion(sp, "0:120:5")
+    add_flexion(sp, "0:120:5", "passive")
     add_out(sp, "output folder (passive.csv, passive.png)")
     add_passive_options(sp)
     add_run_options(sp)
@@ -300,7 +301,7 @@ def build_parser() -> Parser:
     sp.add_argument("--load", required=True, type=float, metavar="LOAD",
                     help="load magnitude, >= 0: N for drawer tests, N m for rotations; its direction comes from "
                          "--test (required)")
-    add_flexion(sp, "0:90:15")
+    add_flexion(sp, "0:90:15", "passive")
     add_out(sp, "output folder (laxity-<test>.csv and .png)")
     sp.add_argument("--data", default=None, metavar="CSV",
                     help="laxity data CSV for the plot (default: the packaged copy of the pooled cadaver data)")
@@ -310,7 +311,7 @@ def build_parser() -> Parser:
 
     sp = _command(sub, "sweep", "maximum isometric extension or flexion over flexion angles")
     add_task(sp)
-    add_flexion(sp, "0:90:5")
+    add_flexion(sp, "0:90:5", "isometric")
     add_out(sp, "output folder (<task>.csv)")
     COCONTRACTION.add(sp)
     add_isometric_options(sp)
@@ -319,7 +320,7 @@ def build_parser() -> Parser:
 
     sp = _command(sub, "reproduce", "the main job: both isometric sweeps, tables and figures")
     add_out(sp, "output folder (extension.csv, flexion.csv, torque-angle.png, forces.png)", default="results")
-    add_flexion(sp, "0:90:5")
+    add_flexion(sp, "0:90:5", "isometric")
     TORQUE_TARGETS.add(sp)
     add_isometric_options(sp)
     add_run_options(sp)
@@ -327,7 +328,7 @@ def build_parser() -> Parser:
 
     sp = _command(sub, "calibrate-muscles", "fit muscle force scales and tendon slack lengths to torque data")
     add_out(sp, "muscle TOML to write (plus .report.md and .report.png beside it)")
-    add_flexion(sp, "0:90:5", "sweep angles of the fit, deg (the grid of reproduce)")
+    add_flexion(sp, "0:90:5", "isometric", "sweep angles of the fit, deg (the grid of reproduce)")
     TORQUE_TARGETS.add(sp)
     sp.add_argument("--max-evaluations", type=int, default=120, metavar="N",
                     help="limit on Levenberg-Marquardt trial evaluations (each: both sweeps), after the start grid "

@@ -157,20 +157,34 @@ class _Flexion(argparse.Action):
 FLEXION_WHY = "--flexion names the knee flexion angle (the flexion_deg column); --angles is its old name"
 
 
-def add_flexion(parser, default: str, what: str = "flexion angles, deg", aliases=("--angles",)):
-    """``--flexion``: the flexion angles of a command (:func:`parse_angles`; the text is checked by
-    :func:`flexion_angles` when the command runs), with ``aliases`` (hidden, deprecated spellings)."""
+def flexion_limits(model: str) -> tuple[float, float, str]:
+    """(lowest, highest flexion in deg, what covers them) of a command's ``model``: ``"passive"`` (the
+    passive path and laxity solves, 0-120 deg) or ``"isometric"`` (the sweeps, 0-100 deg, the fitted
+    patellar track)."""
+    from .experiments.passive import MAX_FLEXION_DEG, MIN_FLEXION_DEG
+    if model == "passive":
+        return MIN_FLEXION_DEG, MAX_FLEXION_DEG, "passive and laxity solves"
+    from .experiments.isometric import MAX_FLEXION_DEG as ISOMETRIC_MAX_DEG
+    return MIN_FLEXION_DEG, ISOMETRIC_MAX_DEG, "isometric sweeps"
+
+
+def add_flexion(parser, default: str, model: str, what: str = "flexion angles, deg", aliases=("--angles",)):
+    """``--flexion``: the flexion angles of a command on ``model`` (:func:`flexion_limits`), as text
+    (:func:`parse_angles`; checked by :func:`flexion_angles` when the command runs), with ``aliases``
+    (hidden, deprecated spellings)."""
+    low, high, _ = flexion_limits(model)
     parser.set_defaults(flexion=default, flexion_option=None)
     parser.add_argument("--flexion", action=_Flexion, default=default, metavar="ANGLES",
-                        help=f"{what}: {ANGLES_HELP} (default %(default)s). {FLEXION_WHY}")
+                        help=f"{what}, within {low:g}-{high:g}: {ANGLES_HELP} (default %(default)s). {FLEXION_WHY}")
     for alias in aliases:
         parser.add_argument(alias, action=_Flexion, canonical="--flexion", dest="flexion", default=default,
                             help=argparse.SUPPRESS)
 
 
-def flexion_angles(args, low: float, high: float, covers: str) -> np.ndarray:
-    """The angles of ``args.flexion`` (deg), refused unless within [``low``, ``high``] deg, the range
-    the command's model covers (``covers`` names it, e.g. "the passive knee")."""
+def flexion_angles(args, model: str) -> np.ndarray:
+    """The angles of ``args.flexion`` (deg), refused unless within the range the command's ``model``
+    covers (:func:`flexion_limits`)."""
+    low, high, covers = flexion_limits(model)
     option = getattr(args, "flexion_option", None) or "--flexion"
     angles = parse_angles(args.flexion, option)
     bad = angles[(angles < low) | (angles > high)]
@@ -183,15 +197,12 @@ def flexion_angles(args, low: float, high: float, covers: str) -> np.ndarray:
 
 def passive_range(args) -> np.ndarray:
     """``--flexion`` of a passive-knee command (passive path, laxity), deg, within its 0-120 deg."""
-    from .experiments.passive import MAX_FLEXION_DEG, MIN_FLEXION_DEG
-    return flexion_angles(args, MIN_FLEXION_DEG, MAX_FLEXION_DEG, "passive and laxity solves")
+    return flexion_angles(args, "passive")
 
 
 def isometric_range(args) -> np.ndarray:
     """``--flexion`` of an isometric command, deg, within the 0-100 deg of the fitted patellar track."""
-    from .experiments.isometric import MAX_FLEXION_DEG
-    from .experiments.passive import MIN_FLEXION_DEG
-    return flexion_angles(args, MIN_FLEXION_DEG, MAX_FLEXION_DEG, "isometric sweeps")
+    return flexion_angles(args, "isometric")
 
 
 # ----------------------------------------------------------------------------------------------

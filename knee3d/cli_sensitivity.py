@@ -38,7 +38,7 @@ def register(sub) -> None:
                     help="local derivatives at the nominal knee (implicit function theorem), Morris elementary "
                          "effects or Sobol indices (required)")
     add_task(sp, default="extension")
-    add_flexion(sp, "0:90:10", "flexion angles of the sweep, deg")
+    add_flexion(sp, "0:90:10", "isometric", "flexion angles of the sweep, deg")
     sp.add_argument("--outputs", default=DEFAULT_OUTPUTS, metavar="LIST",
                     help="comma list of COLUMN@ANGLE, max(COLUMN), min(COLUMN), mean(COLUMN) or COLUMN (every "
                          "angle), COLUMN any sweep column (default %(default)s)")

@@ -38,8 +38,8 @@ def register(sub) -> None:
                                     "several angles an animation over them.")
     add_task(sp)
     # --sweep was the animation's option: an old spelling of --flexion with several angles
-    add_flexion(sp, f"{DEFAULT_FLEXION_DEG:g}", "flexion angle(s), deg, one for a still view, several for an "
-                "animation", aliases=("--angles", "--sweep"))
+    add_flexion(sp, f"{DEFAULT_FLEXION_DEG:g}", "isometric", "flexion angle(s), deg, one for a still view, several "
+                "for an animation", aliases=("--angles", "--sweep"))
     sp.add_argument("--html", default=None, metavar="FILE",
                     help="write the scene as a self-contained static HTML file (default: a page in the temp "
                          "folder, opened in the browser)")

@@ -86,6 +86,9 @@ def test_every_command_and_option_has_help_with_its_default():
     assert with_flexion == {"passive", "laxity", "sweep", "reproduce", "calibrate-muscles", "view", "sensitivity"}
     assert {c for c, o in hidden if o == "--angles"} == with_flexion and {c for c, o in hidden if o == "--sweep"} == {
         "view"}
+    flexion_help = {w.split()[-1]: a.help for w, a in _actions(parser) if "--flexion" in a.option_strings}
+    assert "within 0-120" in flexion_help["passive"] and "within 0-120" in flexion_help["laxity"]
+    assert all("within 0-100" in flexion_help[c] for c in with_flexion - {"passive", "laxity"})
     for name, sub in commands.choices.items():  # --quiet everywhere
         assert "--quiet" in sub.format_help(), name
         sub.format_help()

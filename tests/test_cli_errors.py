@@ -114,7 +114,8 @@ REFUSED = [  # knee3d's own checks: exit status 1
     # input files
     (["passive", "--flexion", "30", "--params", "{missing}", "--out", "{out}"],
      "--params: {missing}: cannot read parameter file"),
-    (["passive", "--flexion", "30", "--params", "{bad_toml}", "--out", "{out}"], "--params: {bad_toml}: not valid TOML"),
+    (["passive", "--flexion", "30", "--params", "{bad_toml}", "--out", "{out}"],
+     "--params: {bad_toml}: not valid TOML"),
     (["passive", "--flexion", "30", "--params", "{folder}", "--out", "{out}"], "--params: {folder}: cannot read"),
     (["laxity", "--test", "anterior", "--load", "100", "--flexion", "30", "--data", "{bad_csv}", "--out", "{out}"],
      "--data: {bad_csv}: a laxity CSV needs the columns"),
