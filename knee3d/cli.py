@@ -122,14 +122,14 @@ def cmd_calibrate(args) -> int:
     everything = load_input("--data", data, load_laxity_targets)
     make_folder("--out", out.parent)
     rep.kernels(PASSIVE_KERNELS)
-    with rep.phase(f"calibrating {len(targets)} laxity targets (laxity-set evaluations)") as cb:
+    with rep.phase(f"calibrating to {len(targets)} laxity target(s)", unit="laxity-set evaluation") as cb:
         res = calibrate_ligaments(params, targets, conditions, fit_stiffness=args.fit_stiffness,
                                   prior_sigma=args.prior_sigma, prior_weight=args.prior_weight,
                                   max_evaluations=args.max_evaluations, progress=cb)
     save_parameters(res.params, out, calibrated_header(res, str(data)), calibrated_sources(res))
     report = out.with_suffix(".report.md")
     # predictions for every target in the file, fitted or not
-    with rep.phase(f"the laxities of all {len(everything)} targets, before and after the fit"):
+    with rep.phase(f"the laxities of all {len(everything)} target(s), before and after the fit"):
         pred_before, _ = model_laxities(res.initial, everything, conditions)
         pred_after, _ = model_laxities(res.params, everything, conditions)
     report.write_text(calibration_report(res, out.name, Path(data).name, everything, pred_before, pred_after)
@@ -207,7 +207,7 @@ def cmd_calibrate_muscles(args) -> int:
     params, muscles, pf = isometric_inputs(args)
     make_folder("--out", out.parent)
     rep.kernels(ISOMETRIC_KERNELS)
-    with rep.phase(f"calibrating muscles at {describe_angles(angles)} (pairs of sweeps)") as cb:
+    with rep.phase(f"calibrating muscles at {describe_angles(angles)}", unit="sweep pair") as cb:
         res = calibrate_muscles(params, muscles, pf, targets, angles, max_evaluations=args.max_evaluations,
                                 progress=cb)
     write_calibrated_muscles(res, start, out, Path(data).name)
@@ -237,7 +237,8 @@ def cmd_lump_ligaments(args) -> int:
     strands = load_input("--strands", strand_file, load_strands)
     make_folder("--out", out.parent)
     rep.kernels(PASSIVE_KERNELS)
-    with rep.phase("strand knee poses") as cb:
+    with rep.phase(f"lumping {len(strands.strands)} strands into the {args.bundles} bundles",
+                   unit="strand knee pose") as cb:
         res = lump_ligaments(base, strands, BUNDLE_SETS[args.bundles], conditions, progress=cb)
     save_parameters(res.params, out, lumped_header(res, str(start), str(strand_file)), lumped_sources(res))
     report = out.with_suffix(".report.md")
@@ -333,7 +334,8 @@ def build_parser() -> Parser:
     sp.add_argument("--max-evaluations", type=int, default=120, metavar="N",
                     help="limit on Levenberg-Marquardt trial evaluations (each: both sweeps), after the start grid "
                          "(default %(default)s)")
-    add_isometric_options(sp, "the uncalibrated Lenhart 2015 base, the start of the fit")
+    # the fit's knees have the packaged pad distance (experiments.muscle_calibration): no --pad-distance here
+    add_isometric_options(sp, "the uncalibrated Lenhart 2015 base, the start of the fit", pad=False)
     add_run_options(sp)
     sp.set_defaults(func=cmd_calibrate_muscles)
 

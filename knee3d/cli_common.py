@@ -359,10 +359,12 @@ class Reporter:
             self.compile_noted = True
 
     @contextmanager
-    def phase(self, desc: str, total: int | None = None, unit: str = "angle", bar: bool = True):
-        """A phase of ``total`` steps (``None``: open-ended, one tick per call of the callback); yields
-        the callback to pass as ``progress=`` (``cb(n)`` advances by ``n``), or None. ``bar=False``:
-        the phase draws its own bar on a terminal (only the start and end lines are ours)."""
+    def phase(self, desc: str, total: int | None = None, unit: str | None = None, bar: bool = True):
+        """A phase of ``total`` steps (``None``: open-ended, one tick per call of the callback, each one
+        ``unit``, default "evaluation"); yields the callback to pass as ``progress=`` (``cb(n)``
+        advances by ``n``), or None. ``bar=False``: the phase draws its own bar on a terminal (only the
+        start and end lines are ours)."""
+        unit = unit or ("angle" if total else "evaluation")
         if self.quiet:
             yield None
             return
@@ -371,7 +373,7 @@ class Reporter:
                 yield None
                 return
             from tqdm import tqdm
-            b = tqdm(total=total, desc=desc, unit=unit if total else "eval", file=self.stream, leave=False)
+            b = tqdm(total=total, desc=desc, unit=unit, file=self.stream, leave=False)
             try:
                 yield b.update if total else (lambda n=1: b.update(1))
             finally:
@@ -385,7 +387,8 @@ class Reporter:
         self.note(f"{desc} ...")
         t0 = time.perf_counter()
         yield tick
-        steps = f", {count[0]} evaluations" if total is None and count[0] else ""
+        n = count[0]
+        steps = f", {n} {unit}{'' if n == 1 else 's'}" if total is None and n else ""
         self.note(f"{desc} done in {time.perf_counter() - t0:.1f} s{steps}")
 
 
@@ -460,13 +463,15 @@ def add_passive_options(parser) -> None:
     GRAVITY.add(parser)
 
 
-def add_isometric_options(parser, muscles_default: str = "the packaged muscles") -> None:
+def add_isometric_options(parser, muscles_default: str = "the packaged muscles", pad: bool = True) -> None:
     """The files and pad of an isometric knee: ``--params``, ``--muscles``, ``--patellofemoral``,
-    ``--pad-distance`` (:func:`isometric_knee`)."""
+    ``--pad-distance`` (unless ``pad`` is off: a command that always uses the packaged pad distance)
+    (:func:`isometric_knee`)."""
     PARAMS.add(parser)
     MUSCLES.add(parser, help=f"muscle TOML file (default: {muscles_default})")
     PATELLOFEMORAL.add(parser)
-    PAD_DISTANCE.add(parser)
+    if pad:
+        PAD_DISTANCE.add(parser)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -492,7 +497,7 @@ def isometric_inputs(args):
     from .muscle_parameters import load_muscle_set
     from .parameters import load_parameters
     from .patellofemoral import load_patellofemoral
-    check_number("--pad-distance", args.pad_distance, low=0.0, low_open=True)
+    check_number("--pad-distance", getattr(args, "pad_distance", None), low=0.0, low_open=True)
     check_number("--cocontraction", getattr(args, "cocontraction", 0.0), low=0.0, high=1.0)
     return (load_input("--params", args.params, load_parameters),
             load_input("--muscles", args.muscles, load_muscle_set),

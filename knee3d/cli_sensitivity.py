@@ -105,6 +105,24 @@ def _check_study_folder(out: Path, spec, space, model, force: bool) -> None:
         (out / name).unlink(missing_ok=True)
 
 
+def _check_scheduler(address: str) -> None:
+    """``--scheduler``: an address dask can read and, for tcp/tls, a port that answers (a 5 s probe),
+    so that a typo is one line before the nominal sweep rather than a traceback after it."""
+    import socket
+
+    from distributed.comm.addressing import parse_address, parse_host_port
+    try:
+        scheme, loc = parse_address(address)
+        host, port = parse_host_port(loc)
+    except ValueError as exc:
+        raise Knee3dError(f"--scheduler {address}: {exc} (give e.g. tcp://host:8786)") from None
+    if scheme in ("tcp", "tls"):
+        try:
+            socket.create_connection((host, port), timeout=5.0).close()
+        except OSError as exc:
+            raise Knee3dError(f"--scheduler {address}: no scheduler answers there ({exc.strerror or exc})") from None
+
+
 def cmd_sensitivity(args) -> int:
     from .experiments.sensitivity.model import ModelParameters
     from .experiments.sensitivity.outputs import parse_outputs
@@ -120,6 +138,8 @@ def cmd_sensitivity(args) -> int:
     check_number("--workers", args.workers, low=1, integer=True)
     check_number("--batch-size", args.batch_size, low=1, integer=True)
     check_number("--seed", args.seed, low=0, integer=True)
+    if args.scheduler is not None:
+        _check_scheduler(args.scheduler)
     out = check_out_folder("--out", args.out, LOCAL_FILES if local else (), args.force)
     params, muscles, pf = isometric_inputs(args)
     model = ModelParameters(params, muscles, pf, float(args.pad_distance))
@@ -133,7 +153,7 @@ def cmd_sensitivity(args) -> int:
         with rep.phase(f"nominal {args.task} sweep {describe_angles(angles)}", len(angles)) as cb:
             nominal = nominal_solution(model, args.task, angles, progress=cb)
         # the output columns are those of a solved state: checked after the nominal sweep, before any sample
-        outputs = parse_outputs(args.outputs, angles, nominal.output_columns)
+        outputs = load_input("--outputs", args.outputs, parse_outputs, angles, nominal.output_columns)
         if local:
             return _local(args, model, space, nominal, outputs, out)
         return _global(args, model, space, spec, nominal, outputs, out)

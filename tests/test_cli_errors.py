@@ -58,6 +58,7 @@ USAGE = [  # argparse: exit status 2
       "--out", "{out}"], "--scheduler"),
     (["sensitivity", "--space", "muscles", "--method", "fast", "--out", "{out}"], "--method"),
     (["calibrate-muscles", "--out", "{out}", "--max-evaluations", "1.5"], "--max-evaluations"),
+    (["calibrate-muscles", "--out", "{out}", "--pad-distance", "0.3"], "--pad-distance"),  # the fit's pad is fixed
     (["bogus-command"], "bogus-command"),
 ]
 
@@ -109,6 +110,10 @@ REFUSED = [  # knee3d's own checks: exit status 1
       "--out", "{out}"], "--batch-size must be an integer >= 1"),
     (["sensitivity", "--space", "{space}", "--method", "morris", "--flexion", "30", "--seed", "-1",
       "--out", "{out}"], "--seed must be an integer >= 0"),
+    (["sensitivity", "--space", "{space}", "--method", "morris", "--flexion", "30", "--scheduler", "nonsense",
+      "--out", "{out}"], "--scheduler nonsense: missing port number"),
+    (["sensitivity", "--space", "{space}", "--method", "morris", "--flexion", "30", "--scheduler",
+      "tcp://127.0.0.1:1", "--out", "{out}"], "--scheduler tcp://127.0.0.1:1: no scheduler answers there"),
     (["sensitivity", "--space", "{space}", "--method", "local", "--flexion", "30", "--samples", "4",
       "--out", "{out}"], "--samples, --workers and --scheduler belong to morris and sobol"),
     # input files
@@ -260,6 +265,24 @@ def test_a_folder_of_another_study_is_refused_before_the_nominal_sweep(tmp_path,
     with pytest.raises(AssertionError, match="a solve started"):
         main(argv + ["--force"])
     assert not (study / "study.json").exists()
+
+
+def test_sensitivity_outputs_are_checked_before_any_sample(tmp_path, capsys, monkeypatch):
+    """The output columns are those of a solved state: --outputs is checked right after the nominal
+    sweep (one angle here), before the study starts (no study.json, no sample solved)."""
+    import knee3d.experiments.sensitivity.runner as runner
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("the study started before --outputs was checked")
+    monkeypatch.setattr(runner, "run_study", refuse)
+    space = tmp_path / "s.toml"
+    space.write_text(SPACE)
+    assert main(["sensitivity", "--space", str(space), "--method", "morris", "--flexion", "45", "--samples", "2",
+                 "--outputs", "max(nonsense)", "--out", str(tmp_path / "study"), "--quiet"]) == 1
+    err = capsys.readouterr().err
+    _one_line(err)
+    assert "knee3d: error: --outputs: output 'max(nonsense)': no sweep column 'nonsense'" in err
+    assert not (tmp_path / "study").exists()
 
 
 def test_the_installed_command_prints_one_line_and_no_traceback(tmp_path):
