@@ -149,7 +149,7 @@ def test_the_compile_note_follows_numba_cache(tmp_path, monkeypatch):
     tag = f"py{sys.version_info.major}{sys.version_info.minor}"
     (sub / f"elements._kernel-31.{tag}.nbi").write_bytes(b"")
     assert kernels_cached(["elements"]) and not kernels_cached(["elements", "hill"])
-    (sub / f"hill.active_force-12.py30.nbi").write_bytes(b"")  # another Python's cache does not count
+    (sub / "hill.active_force-12.py30.nbi").write_bytes(b"")  # another Python's cache does not count
     assert not kernels_cached(["elements", "hill"])
     (sub / f"hill.active_force-12.{tag}.nbi").write_bytes(b"")
     warm = Reporter("sweep", stream=io.StringIO())
