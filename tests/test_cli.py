@@ -226,3 +226,32 @@ def test_view_of_several_angles_prints_one_table(tmp_path, capsys):
     rows = [line.split() for line in text[3:5]]
     assert [r[0] for r in rows] == ["30", "45"] and all(float(r[1]) > 0 for r in rows)
     assert text[5] == f"wrote {out}" and len(text) == 6  # no block per angle
+
+
+class _Terminal(io.StringIO):
+    def isatty(self):
+        return True
+
+
+def test_on_a_terminal_a_phase_is_a_progress_bar():
+    stream = _Terminal()
+    rep = Reporter("sweep", stream=stream)
+    assert rep.terminal
+    with rep.phase("extension sweep 30-40 deg", 2) as cb:
+        cb(1)
+        cb(1)
+    with rep.phase("a phase with a bar of its own", 3, bar=False) as cb:
+        assert cb is None
+    text = stream.getvalue()
+    assert "extension sweep 30-40 deg:" in text and "0/2" in text  # tqdm redraws at most every 0.1 s
+    assert "done in" not in text and "a phase with a bar of its own" not in text
+
+
+def test_ctrl_c_is_one_line_and_exit_130(tmp_path, capsys, monkeypatch):
+    import knee3d.experiments.passive as exp_passive
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+    monkeypatch.setattr(exp_passive, "passive_path", interrupted)
+    assert main(["passive", "--flexion", "30", "--out", str(tmp_path), "--quiet"]) == 130
+    assert capsys.readouterr().err.strip() == "knee3d: interrupted"
