@@ -16,7 +16,7 @@ blocks (e.g. an unloaded patella: its pose and forces fixed, its equations dropp
 Armijo backtracking on 0.5 |S r|^2 with S the blocks' merit scales, Levenberg-Marquardt steps when
 the Newton step does not descend) and returns a :class:`Solution` with a :class:`Status`.
 :func:`implicit_derivative` gives dz/dp at a solution; :func:`continuation` follows a solution
-along a parameter (secant predictor, step halving, an optional fallback).
+along a parameter (secant, tangent or Hermite predictors, step control, an optional fallback).
 """
 
 from __future__ import annotations
@@ -412,6 +412,26 @@ class EquilibriumProblem(Problem):
             worst = max(worst, np.abs(dz[self._rotation]).max() / options.max_rotation_step_rad)
         return dz / worst if worst > 1.0 else dz
 
+    def tangent(self, at, coordinate: str) -> np.ndarray:
+        """dz/dp along the prescribed ``coordinate`` p at a solution: -(dr/dz)^-1 dr/dp (implicit
+        function theorem), ``at`` a converged :class:`Solution` or an :class:`Evaluation` with its
+        Jacobian. dr/dp is exact and costs no evaluation: the accumulator's column of p
+        (``dtau_dq[balanced, p]``, ``dconstraint_dq[kept equations, p]``). Returns (n_unknowns,), each
+        unknown's unit per unit of p (rad or m)."""
+        if isinstance(at, Solution):
+            if not at.converged:
+                raise Knee3dError(f"{self.name}: a tangent needs a converged solution (status {at.status})")
+            at = at.evaluation
+        if at is None or at.J is None:
+            raise Knee3dError(f"{self.name}: a tangent needs an evaluation with its Jacobian")
+        if coordinate in self.free_names or coordinate not in self.model.coordinate_names:
+            raise Knee3dError(f"{self.name}: {coordinate!r} is not a prescribed coordinate; prescribed: "
+                              f"{', '.join(n for n in self.model.coordinate_names if n not in self.free_names)}")
+        c = self.model.coordinate(coordinate)
+        acc = at.acc
+        dr_dp = np.concatenate([acc.dtau_dq[self.balanced, c], acc.dconstraint_dq[self.equation_index, c]])
+        return -np.linalg.solve(at.J, dr_dp)
+
 
 @dataclass
 class Solution:
@@ -554,7 +574,11 @@ def implicit_derivative(solution, dresidual_dp: np.ndarray) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------------------------
-# continuation
+# continuation: predictor-corrector (the predictors "last", "secant", "tangent" and "hermite", the
+# tangents from EquilibriumProblem.tangent, step halving on failure, step control by predicted error)
+
+PREDICTORS = ("last", "secant", "tangent", "hermite")
+
 
 @dataclass(frozen=True)
 class ContinuationRules:
@@ -564,9 +588,23 @@ class ContinuationRules:
     failure ends the walk); otherwise the first step is ``first_step`` (default: the whole way),
     at most ``max_step``, multiplied by ``grow`` after a success and halved after a failure, at
     most ``max_failures`` times (or until it is below ``min_step``), in at most ``max_steps``
-    solves. ``predictor``: "secant" (through the last two solutions, where there are two) or
-    "last" (the last solution). ``retry_from_last``: a predicted start that fails is retried from
-    the last solution before the step counts as failed."""
+    solves. ``retry_from_last``: a predicted start that fails is retried from the last solution
+    before the step counts as failed.
+
+    ``predictor``, the start of each solve: "last" (the last solution), "secant" (the line through
+    the last two solutions), "tangent" (first order from the last solution and its tangent dz/dt),
+    "hermite" (the cubic Hermite through the last two solutions and their tangents). Where its data
+    are missing a predictor falls back to the next simpler one (hermite -> tangent -> secant ->
+    last): from one solved point with its tangent, "hermite" takes a tangent step. Tangents come
+    from the ``tangent`` callable of :func:`continuation`.
+
+    ``error_tol``: step control by predicted error (None: off; it needs tangents). The error
+    estimate of a step to t is e = max |z_hermite(t) - z_tangent(t)| / scale (with one tangent:
+    |z_secant(t) - z_tangent(t)| / scale; scale: continuation's ``error_scale``, per unknown),
+    which grows as h^2 with the step h (both predictions agree to first order). A step whose
+    estimate exceeds ``error_tol`` is shortened to h sqrt(error_tol / e) (not below ``min_step``)
+    before it is tried; so a step grows (by ``grow`` after each success) only while the path is
+    straight enough for its predictor."""
 
     schedule: tuple | None = None
     first_step: float | None = None
@@ -577,12 +615,20 @@ class ContinuationRules:
     max_steps: int = 10_000
     predictor: str = "secant"
     retry_from_last: bool = False
+    error_tol: float | None = None
+
+    def __post_init__(self):
+        if self.predictor not in PREDICTORS:
+            raise Knee3dError(f"continuation predictor {self.predictor!r}; valid: {', '.join(PREDICTORS)}")
+        if self.error_tol is not None and not self.error_tol > 0:
+            raise Knee3dError(f"continuation error_tol must be > 0, got {self.error_tol}")
 
 
 @dataclass
 class ContinuationPath:
     """The walk: ``result`` (the last solve: at the target when ``reached``), the last parameter
-    value solved (``t_reached``), the accepted (t, z) history and the number of solves."""
+    value solved (``t_reached``), the accepted (t, z) history, the tangents dz/dt at those points
+    (None where unknown) and the number of solves."""
 
     result: object
     reached: bool
@@ -590,41 +636,93 @@ class ContinuationPath:
     history: list
     solves: int
     t_failed: float | None = None  # the value of the last failed attempt (None if none failed)
+    tangents: list = field(default_factory=list)
 
     @property
     def last_z(self):
         return self.history[-1][1]
 
+    @property
+    def last_tangent(self):
+        """dz/dt at the last accepted point (None if unknown)."""
+        return self.tangents[-1] if self.tangents else None
 
-def _predict(history, t, predictor):
+
+def _predictions(history, tangents, t) -> dict:
+    """Every prediction of z(t) the data allow: "last", "secant", "tangent", "hermite"."""
     t1, z1 = history[-1]
-    if predictor == "secant" and len(history) >= 2:
+    m1 = tangents[-1] if tangents else None
+    out = {"last": np.array(z1, float)}
+    if len(history) >= 2:
         t0, z0 = history[-2]
-        if abs(t1 - t0) > 1e-15:
-            return z1 + (z1 - z0) * (t - t1) / (t1 - t0)
-    return np.array(z1, float)
+        h = t1 - t0
+        if abs(h) > 1e-15:
+            out["secant"] = z1 + (z1 - z0) * (t - t1) / h
+            m0 = tangents[-2] if len(tangents) >= 2 else None
+            if m0 is not None and m1 is not None:
+                # cubic Hermite on [t0, t1] in s = (t - t0) / h, evaluated (extrapolated) at t
+                s = (t - t0) / h
+                s2, s3 = s * s, s * s * s
+                out["hermite"] = ((2 * s3 - 3 * s2 + 1) * z0 + (s3 - 2 * s2 + s) * h * m0
+                                  + (-2 * s3 + 3 * s2) * z1 + (s3 - s2) * h * m1)
+    if m1 is not None:
+        out["tangent"] = z1 + m1 * (t - t1)
+    return out
+
+
+_FALLBACK = {"hermite": ("hermite", "tangent", "secant", "last"), "tangent": ("tangent", "secant", "last"),
+             "secant": ("secant", "last"), "last": ("last",)}
+
+
+def predict(history, t, predictor, tangents=()):
+    """z predicted at t by ``predictor`` (or the next simpler one where its data are missing)."""
+    preds = _predictions(history, list(tangents), t)
+    return next(preds[k] for k in _FALLBACK[predictor] if k in preds)
+
+
+def _predicted_error(history, tangents, t, scale):
+    """The step-control estimate (:class:`ContinuationRules`) at t, or None without a tangent."""
+    preds = _predictions(history, tangents, t)
+    if "tangent" not in preds:
+        return None
+    other = preds.get("hermite", preds.get("secant"))
+    if other is None:
+        return None
+    return float(np.max(np.abs(other - preds["tangent"]) / scale))
 
 
 def continuation(solve: Callable, history: list, target: float, rules: ContinuationRules = ContinuationRules(),
                  accept: Callable | None = None, fallback: Callable | None = None,
-                 on_accept: Callable | None = None) -> ContinuationPath:
-    """Follow a solution from the last of ``history`` ([(t, z), ...], solved) to ``target``.
+                 on_accept: Callable | None = None, tangent: Callable | None = None,
+                 error_scale=None) -> ContinuationPath:
+    """Follow a solution from the last of ``history`` ([(t, z) or (t, z, dz/dt), ...], solved) to
+    ``target``.
 
     ``solve(t, z_start)`` returns a result with ``converged`` and ``z``; ``accept(result, z_pred)``
     (optional) may refuse a converged result (e.g. one that jumped to another branch): it then
     counts as a failure; ``fallback(t)`` (optional) is tried when the step would fail for the last
     time, and its result used if it converged; ``on_accept(t, result)`` is called after each
-    accepted step. Returns a :class:`ContinuationPath`.
+    accepted step; ``tangent(t, result)`` (optional) returns dz/dt at an accepted result (or None)
+    for the "tangent" and "hermite" predictors and the step control; ``error_scale`` (scalar or per
+    unknown, default 1): the unknowns' scale of that control (:class:`ContinuationRules`). Returns a
+    :class:`ContinuationPath`.
     """
-    hist = [(float(t), np.array(z, float)) for t, z in history]
+    hist, tans = [], []
+    for entry in history:
+        hist.append((float(entry[0]), np.array(entry[1], float)))
+        tans.append(None if len(entry) < 3 or entry[2] is None else np.array(entry[2], float))
     if not hist:
         raise Knee3dError("continuation needs a solved start")
+    scale = 1.0 if error_scale is None else np.asarray(error_scale, float)
     solves = 0
     result = None
 
+    def path(result, reached, t_failed=None):
+        return ContinuationPath(result, reached, hist[-1][0], hist, solves, t_failed, tans)
+
     def attempt(t):
         nonlocal solves
-        z_pred = _predict(hist, t, rules.predictor)
+        z_pred = predict(hist, t, rules.predictor, tans)
         res = solve(t, z_pred)
         solves += 1
         ok = res.converged and (accept is None or accept(res, z_pred))
@@ -636,20 +734,24 @@ def continuation(solve: Callable, history: list, target: float, rules: Continuat
             res = res2
         return res, ok
 
+    def accepted(t, res):
+        hist.append((t, res.z.copy()))
+        tans.append(None if tangent is None else tangent(t, res))
+        if on_accept:
+            on_accept(t, res)
+
     if rules.schedule is not None:
         for t in list(rules.schedule):
             result, ok = attempt(float(t))
             if not ok:
-                return ContinuationPath(result, False, hist[-1][0], hist, solves, float(t))
-            hist.append((float(t), result.z.copy()))
-            if on_accept:
-                on_accept(float(t), result)
-        return ContinuationPath(result, abs(hist[-1][0] - target) < 1e-12, hist[-1][0], hist, solves)
+                return path(result, False, float(t))
+            accepted(float(t), result)
+        return path(result, abs(hist[-1][0] - target) < 1e-12)
 
     t_last = hist[-1][0]
     span = target - t_last
     if abs(span) < 1e-15:
-        return ContinuationPath(None, True, t_last, hist, 0)
+        return path(None, True)
     direction = np.sign(span)
     step = abs(span) if rules.first_step is None else min(rules.first_step, abs(span))
     failures = 0
@@ -657,8 +759,13 @@ def continuation(solve: Callable, history: list, target: float, rules: Continuat
     while solves < rules.max_steps:
         if rules.max_step is not None:
             step = min(step, rules.max_step)
+        if rules.error_tol is not None:
+            e = _predicted_error(hist, tans, hist[-1][0] + direction * min(step, abs(target - hist[-1][0])), scale)
+            if e is not None and e > rules.error_tol:
+                step = max(min(step, abs(target - hist[-1][0])) * np.sqrt(rules.error_tol / e), rules.min_step)
         t = hist[-1][0] + direction * step
-        if (direction > 0 and t > target) or (direction < 0 and t < target):
+        # (past the target, or short of it by round-off: a step-controlled walk would add a tiny step)
+        if (direction > 0 and t > target) or (direction < 0 and t < target) or abs(target - t) <= 1e-9 * abs(span):
             t = target
         result, ok = attempt(t)
         last_chance = ((rules.max_failures is not None and failures == rules.max_failures)
@@ -668,11 +775,9 @@ def continuation(solve: Callable, history: list, target: float, rules: Continuat
             if alt is not None and alt.converged:
                 result, ok = alt, True
         if ok:
-            hist.append((t, result.z.copy()))
-            if on_accept:
-                on_accept(t, result)
+            accepted(t, result)
             if abs(t - target) < 1e-15:
-                return ContinuationPath(result, True, t, hist, solves)
+                return path(result, True)
             step *= rules.grow
         else:
             failures += 1
@@ -680,4 +785,4 @@ def continuation(solve: Callable, history: list, target: float, rules: Continuat
             if (rules.max_failures is not None and failures > rules.max_failures) or step * 0.5 < rules.min_step:
                 break
             step *= 0.5
-    return ContinuationPath(result, False, hist[-1][0], hist, solves, t_failed)
+    return path(result, False, t_failed)

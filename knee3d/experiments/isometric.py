@@ -1,10 +1,12 @@
 """Isometric torque-angle sweeps: maximum isometric knee extension and flexion.
 
 Continuation (:func:`knee3d.problems.continuation`): at the first angle the agonists' activation
-is raised in steps (``ACTIVATION_CONTINUATION``: from 2 % to 100 %) from a start with the tibia at
-its passive equilibrium and the patella seated on the groove; along the sweep each angle starts
-from a secant prediction through the two previous solutions, with the angle step halved (down to
-1/8 of it, ``ANGLE_CONTINUATION``) when a solve fails.
+is raised from a start with the tibia at its passive equilibrium and the patella seated on the
+groove (``ACTIVATION_CONTINUATION``: half of it, then all of it, a failed step halved); along the
+sweep each angle starts from the cubic Hermite prediction through the two previous solutions and
+their tangents dz/dphi (taken from each solve's last Newton evaluation), with the angle step halved
+(down to 1/8 of it, ``ANGLE_CONTINUATION``) when a solve fails. Both directions of a sweep start
+from the warm starts (contact points, wrap geodesics) the first angle left.
 Where both fail, the antagonist homotopy is tried: the equilibrium with the antagonists at a small
 activation (0.05, which loads a slack quadriceps in the flexion task), followed down to the task's own
 activation; only that final equilibrium counts. A failed angle is reported as such (its row says
@@ -20,14 +22,16 @@ import numpy as np
 
 from ..equilibrium import FREE, SolverOptions, TibialLoad, solve_equilibrium
 from ..isometric import (RECOVERABLE, IsometricKnee, IsometricResult, IsometricTask, failed_result,
-                         solve_isometric)
+                         isometric_result, solve_isometric)
 from ..model import KneeData
 from ..patellofemoral import seat_patella
-from ..problems import ContinuationRules, Status, continuation
+from ..problems import ContinuationRules, Status, continuation, newton, predict
 from .passive import check_flexion_angles
 
-ACTIVATION_STEPS = (0.02, 0.05, 0.1, 0.2, 0.35, 0.55, 0.8, 1.0)
-ACTIVATION_CONTINUATION = ContinuationRules(schedule=ACTIVATION_STEPS, predictor="last")
+# the first angle's activation: half of it first, then (doubled) all of it; a failed step is halved,
+# down to 1 % of the activation (each solve starts from the last pose with its forces re-guessed)
+ACTIVATION_CONTINUATION = ContinuationRules(first_step=0.5, grow=2.0, max_failures=None, min_step=0.01,
+                                            predictor="last")
 MAX_FLEXION_DEG = 100.0
 
 
@@ -62,6 +66,30 @@ def _start(knee: IsometricKnee, task: IsometricTask, flexion_rad: float) -> np.n
 
 
 
+def solve_with_tangent(knee: IsometricKnee, task: IsometricTask, flexion_rad: float, z0, activation,
+                       options: SolverOptions = SolverOptions(), data: KneeData | None = None):
+    """:func:`~knee3d.isometric.solve_isometric` and the tangent dz/dphi of its solution (rad^-1 in
+    the unknowns' units), from the last Newton evaluation (no evaluation of its own:
+    :meth:`~knee3d.problems.EquilibriumProblem.tangent`). Returns (result, tangent); the tangent is
+    None where the result is not a converged full equilibrium (e.g. an unloaded patella). The
+    common case (Newton converges from ``z0``) is run here; every other one (a start with the
+    patella unloaded, a failed Newton) is left to ``solve_isometric`` from the same warm starts."""
+    data = knee.default_data() if data is None else data
+    z0 = np.asarray(z0, float)
+    passive_quads = bool(np.all(activation[knee.extensors] <= knee.muscle_set.hill.minimum_activation))
+    if passive_quads and not np.any(z0[11:14]):  # solve_isometric may try the unloaded patella first
+        return solve_isometric(knee, task, flexion_rad, z0, activation, options, data), None
+    problem = knee.problem(flexion_rad, activation)
+    warm = data.snapshot()
+    sol = newton(problem, data, z0, options)
+    if not sol.converged:
+        data.restore(warm)
+        return solve_isometric(knee, task, flexion_rad, z0, activation, options, data), None
+    result = isometric_result(knee, task, flexion_rad, sol.z, sol.r, sol.status, sol.message, sol.log, sol.condition,
+                              knee.state(sol.evaluation))
+    return result, problem.tangent(sol, "tibia_flexion")
+
+
 def _force_guess(knee, z, flexion_rad, activation, data=None):
     """Contact, ligament and pad forces that best balance tibia and patella at the pose of ``z``
     (the residual is linear in them): scaled linear least squares, lambda and T kept >= 0."""
@@ -80,13 +108,18 @@ def solve_first_angle(knee: IsometricKnee, task: IsometricTask, flexion_rad: flo
                       data: KneeData | None = None) -> IsometricResult:
     """The first angle of a sweep: activation continuation from a passive start; where that fails,
     the antagonist homotopy (:func:`antagonist_homotopy`)."""
+    return _seed(knee, task, flexion_rad, options, homotopy, data)[0]
+
+
+def _seed(knee, task, flexion_rad, options, homotopy=True, data=None):
+    """:func:`solve_first_angle` and the tangent dz/dphi of its result (None if unknown)."""
     data = knee.default_data() if data is None else data
-    res = _activation_continuation(knee, task, flexion_rad, options, data)
+    res, dz = _activation_continuation(knee, task, flexion_rad, options, data, with_tangent=True)
     if not res.converged and homotopy:
         alt = antagonist_homotopy(knee, task, flexion_rad, options, data)
         if alt is not None:
-            return alt
-    return res
+            return alt, None
+    return res, dz
 
 
 # antagonist activations followed down to the task's own (0): the first loads a slack quadriceps
@@ -126,24 +159,32 @@ def antagonist_homotopy(knee: IsometricKnee, task: IsometricTask, flexion_rad: f
     return replace(res, message=f"{res.message} (reached by antagonist homotopy from activation {steps[0]})")
 
 
-def _activation_continuation(knee, task, flexion_rad, options, data=None):
+def _activation_continuation(knee, task, flexion_rad, options, data=None, with_tangent=False):
+    """Raise the agonists' activation from a passive start to the task's (:data:`ACTIVATION_CONTINUATION`).
+    Returns the result at full activation (or the failed one); with ``with_tangent``, (result, dz/dphi
+    of it or None)."""
     data = knee.default_data() if data is None else data
     try:
         z = _start(knee, task, flexion_rad)
         act = knee.task_activation(task, flexion_rad)
     except RECOVERABLE as exc:
-        return failed_result(knee, task, flexion_rad, np.full(15, np.nan), f"no start: {exc}")
+        res = failed_result(knee, task, flexion_rad, np.full(15, np.nan), f"no start: {exc}")
+        return (res, None) if with_tangent else res
+    tangents = {}
 
     def solve(s, z):
-        return solve_isometric(knee, task, flexion_rad, _force_guess(knee, z, flexion_rad, act * s, data),
-                               activation=act * s, options=options, data=data)
+        res, tangents[s] = solve_with_tangent(knee, task, flexion_rad, _force_guess(knee, z, flexion_rad, act * s, data),
+                                              act * s, options, data)
+        return res
 
     path = continuation(solve, [(0.0, z)], 1.0, ACTIVATION_CONTINUATION)
-    if not path.reached:
-        res = path.result
-        return replace(res, message=f"activation continuation stopped at {path.t_failed:.2f} of full activation: "
-                                    f"{res.message}")
-    return path.result
+    res, dz = path.result, None
+    if path.reached:
+        dz = tangents.get(path.t_reached)
+    else:
+        res = replace(res, message=f"activation continuation stopped at {path.t_failed:.2f} of full activation: "
+                                   f"{res.message}")
+    return (res, dz) if with_tangent else res
 
 
 START_DEG = 45.0  # sweeps start mid-range, where both tasks load the patella, and continue outward
@@ -153,7 +194,8 @@ def isometric_sweep(knee: IsometricKnee, task: IsometricTask, flexion_deg, optio
                     progress: Callable | None = None, start_deg: float = START_DEG) -> IsometricSweep:
     """Solve ``task`` at every angle (deg, within [0, 100]) by continuation: first at ``start_deg``
     (activation continuation; reported only if it is one of the angles), then outward in both
-    directions through the requested angles."""
+    directions through the requested angles, each direction from the warm starts the first angle
+    left (so that the down branch does not depend on the up branch)."""
     angles = check_flexion_angles(flexion_deg)
     if angles.max() > MAX_FLEXION_DEG:
         from ..errors import Knee3dError
@@ -161,21 +203,25 @@ def isometric_sweep(knee: IsometricKnee, task: IsometricTask, flexion_deg, optio
                           f"got {angles.max():g} deg")
     results = [None] * len(angles)
     data = knee.create_data()
-    seed = solve_first_angle(knee, task, np.radians(start_deg), options, data=data)
+    seed, seed_tangent = _seed(knee, task, np.radians(start_deg), options, data=data)
+    seed_warm = data.snapshot()
     up = [i for i in np.argsort(angles) if angles[i] >= start_deg]
     down = [i for i in np.argsort(angles)[::-1] if angles[i] < start_deg]
-    for order in (up, down):
-        history = [(seed.flexion_rad, seed.z.copy())] if seed.converged else []
+    for branch, order in enumerate((up, down)):
+        if branch:
+            data.restore(seed_warm)
+        history = [(seed.flexion_rad, seed.z.copy(), seed_tangent)] if seed.converged else []
         for i in order:
             rad = np.radians(angles[i])
+            dz = None
             if not history:
-                res = solve_first_angle(knee, task, rad, options, data=data)
+                res, dz = _seed(knee, task, rad, options, data=data)
             elif abs(rad - history[-1][0]) < 1e-12:
-                res = seed
+                res, dz = seed, seed_tangent
             else:
-                res = _continue(knee, task, history, rad, options, data=data)
+                res, dz = _continue(knee, task, history, rad, options, data=data)
             if res.converged:
-                history.append((rad, res.z.copy()))
+                history.append((rad, res.z.copy(), dz))
             results[i] = res
             if progress:
                 progress(1)
@@ -196,28 +242,34 @@ def jumped(z_new, z_predicted) -> bool:
     return bool(np.abs(d[:3]).max() > JUMP_TRANSLATION_M or np.abs(d[3:5]).max() > JUMP_ROTATION_RAD)
 
 
-# angle steps: the whole way to the next angle from a secant prediction (retried from the last
-# solution), halved at most three times; the antagonist homotopy before the last failure
-ANGLE_CONTINUATION = ContinuationRules(max_failures=3, predictor="secant", retry_from_last=True)
+# angle steps: the whole way to the next angle from the cubic Hermite prediction through the two
+# previous solutions and their tangents (retried from the last solution), halved at most three
+# times; the antagonist homotopy before the last failure
+ANGLE_CONTINUATION = ContinuationRules(max_failures=3, predictor="hermite", retry_from_last=True)
 
 
 def _continue(knee, task, history, rad, options, max_halvings=3, data: KneeData | None = None):
-    """From the last converged angle to ``rad`` (:data:`ANGLE_CONTINUATION`; a solution that jumps
-    off its predicted branch, :func:`jumped`, is a failure)."""
+    """From the last converged angle to ``rad`` (:data:`ANGLE_CONTINUATION`; ``history``: the sweep's
+    [(angle, z, dz/dphi or None)]; a solution that jumps off its predicted branch, :func:`jumped`, is
+    a failure). Returns (result at ``rad``, its tangent dz/dphi or None)."""
     data = knee.default_data() if data is None else data
+    solved = []  # (result, its tangent): looked up by identity
 
     def solve(a, z0):
-        return solve_isometric(knee, task, a, z0, activation=knee.task_activation(task, a), options=options,
-                               data=data)
+        res, dz = solve_with_tangent(knee, task, a, z0, knee.task_activation(task, a), options, data)
+        solved.append((res, dz))
+        return res
 
-    path = continuation(solve, list(history[-2:]), rad, replace(ANGLE_CONTINUATION, max_failures=max_halvings),
+    rules = replace(ANGLE_CONTINUATION, max_failures=max_halvings)
+    path = continuation(solve, list(history[-2:]), rad, rules,
                         accept=lambda res, z_pred: not jumped(res.z, z_pred),
-                        fallback=lambda a: antagonist_homotopy(knee, task, a, options, data))
+                        fallback=lambda a: antagonist_homotopy(knee, task, a, options, data),
+                        tangent=lambda a, res: next((dz for r, dz in reversed(solved) if r is res), None))
     res = path.result
     if path.reached:
-        return res
+        return res, path.last_tangent
     if res.converged:  # converged, but refused: it jumped off the branch it was predicted on
-        z_pred = _secant(path.history, path.t_failed)
+        z_pred = predict(path.history, path.t_failed, rules.predictor, path.tangents)
         res = replace(res, converged=False, status=Status.JUMPED,
                       message=f"the solution left its branch: tibial pose {np.round(1e3 * (res.z[:3] - z_pred[:3]), 1)} "
                               f"mm, {np.round(np.degrees(res.z[3:5] - z_pred[3:5]), 1)} deg from the prediction")
@@ -225,12 +277,7 @@ def _continue(knee, task, history, rad, options, max_halvings=3, data: KneeData 
         res = replace(res, flexion_rad=float(rad), converged=False,
                       message=f"continuation toward {np.degrees(rad):.1f} deg stalled at "
                               f"{np.degrees(path.t_reached):.2f} deg: {res.message}")
-    return res
-
-
-def _secant(history, t):
-    (t0, z0), (t1, z1) = (history[-2], history[-1]) if len(history) >= 2 else (history[-1], history[-1])
-    return z1 + (z1 - z0) * (t - t1) / (t1 - t0) if abs(t1 - t0) > 1e-15 else np.array(z1, float)
+    return res, None
 
 
 def default_torque_targets_path():
