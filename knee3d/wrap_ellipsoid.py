@@ -447,7 +447,7 @@ def _dense_hessian(Hd, Ho, cr, v):
     return H - (cr * v)[:, None] * v[None, :]
 
 
-def _ellipsoid_model(th, p1, p2, D, W, N, need_hess=True):
+def _ellipsoid_model(th, p1, p2, D, W, N, need_hess=True, dense=True):
     """F(th) = |p1 - y_0| + sqrt(N sum |y_{k+1} - y_k|^2) + |y_N - p2| (+ end-segment guard) for a
     batch of K problems (th (K, N+1, 2); p1, p2 (K, 3); W (K, 4) = dims^-2 and the quadrant code
     (:func:`_side_code`); D (K, 3, 3)).
@@ -456,7 +456,8 @@ def _ellipsoid_model(th, p1, p2, D, W, N, need_hess=True):
     from its block-tridiagonal + rank-one structure:
     H = J^T [(N/G) (Lap x I3) - N^2/(4 G^3) gS gS^T + end blocks] J + (F_y . y_ab) curvature blocks,
     with J = blockdiag(dy_k/dth_k) and gS = dS/dy = 2 Lap y; the structured parts are kept too
-    (Hd, Ho, cr, v: diagonal and upper off-diagonal 2x2 blocks, H = blocks - cr v v^T).
+    (Hd, Ho, cr, v: diagonal and upper off-diagonal 2x2 blocks, H = blocks - cr v v^T); ``dense``
+    False: the structured parts only (no H).
     """
     K, N1 = th.shape[0], th.shape[1]
     n = 2 * N1
@@ -479,7 +480,7 @@ def _ellipsoid_model(th, p1, p2, D, W, N, need_hess=True):
     out["pen"] = pen
     out["d1"] = p1 - out["y"][:, 0]
     out["d2"] = p2 - out["y"][:, -1]
-    if need_hess:
+    if need_hess and dense:
         out["H"] = np.array([_dense_hessian(out["Hd"][q], out["Ho"][q], out["cr"][q], out["v"][q])
                              for q in range(K)])
     return out
@@ -514,7 +515,7 @@ def _chart_matrix(k, dims):
 
 # Near the straight/wrapped transition the vertex problem is nearly singular and Newton stalls at
 # round-off; a stalled point with |dF/dth| below this (m per rad: the length error is ~g^2/H, far
-# below 1e-12 m) and a Hessian positive semi-definite up to round-off (:func:`_psd`) is accepted by
+# below 1e-12 m) and a Hessian positive semi-definite up to round-off (:func:`_psd_structured`) is accepted by
 # the restart (:func:`_ellipsoid_restart`).
 _G_ACCEPT_STALLED = 1e-6
 
@@ -523,9 +524,48 @@ _PSD_RTOL = 1e-10  # "semi-definite up to round-off": smallest eigenvalue > -_PS
 
 
 def _psd(H) -> bool:
-    """Positive semi-definite up to round-off (singular at the straight/wrapped transition)."""
+    """Positive semi-definite up to round-off (singular at the straight/wrapped transition), from the
+    dense eigenvalues: the reference of :func:`_psd_structured` (tests)."""
     w = np.linalg.eigvalsh(H)
     return bool(w[0] > -_PSD_RTOL * np.abs(w).max())
+
+
+@_jit
+def _psd_structured(Hd, Ho, cr, v, rtol):
+    """:func:`_psd` of the structured Hessian H = T - cr v v^T (blocks Hd, Ho) in O(N), by the band
+    Cholesky + Sherman-Morrison positive-definiteness test (:func:`_hessian_factor`): smallest
+    eigenvalue > -rtol max |eigenvalue|. H positive definite: True. H + s I not positive definite
+    with s = rtol B, B >= max |eigenvalue| (the row-sum bound of H): lam_min <= -s, False. Only in
+    between (lam_min in (-s, 0], rare) are the extreme eigenvalues computed
+    (:func:`_structured_extreme_eigenvalues`, O(N) bisection) for the exact rule."""
+    N1 = Hd.shape[0]
+    n = 2 * N1
+    Lb, z2 = np.empty((n, 4)), np.empty(n)
+    ok, den = _hessian_factor(Hd, Ho, cr, v, Lb, z2)
+    if ok and den > 0.0:
+        return True
+    sv = 0.0
+    for i in range(n):
+        sv += abs(v[i])
+    bound = 0.0  # max_i sum_j |H_ij| <= max_i (sum_j |T_ij| + cr |v_i| sum_j |v_j|)
+    for k in range(N1):
+        for a in range(2):
+            r = abs(Hd[k, a, 0]) + abs(Hd[k, a, 1]) + abs(cr) * abs(v[2 * k + a]) * sv
+            if k < N1 - 1:
+                r += abs(Ho[k, a, 0]) + abs(Ho[k, a, 1])
+            if k > 0:
+                r += abs(Ho[k - 1, 0, a]) + abs(Ho[k - 1, 1, a])
+            bound = max(bound, r)
+    shift = rtol * bound
+    Hs = Hd.copy()
+    for k in range(N1):
+        Hs[k, 0, 0] += shift
+        Hs[k, 1, 1] += shift
+    ok, den = _hessian_factor(Hs, Ho, cr, v, Lb, z2)
+    if not (ok and den > 0.0):
+        return False
+    lo, hi = _structured_extreme_eigenvalues(Hd, Ho, cr, v, True)
+    return lo > -rtol * max(abs(lo), abs(hi))
 
 
 _MODEL_KEYS = ("F", "y", "Jy", "e1", "e2", "l1", "l2", "g", "Hd", "Ho", "cr", "v")
@@ -1033,14 +1073,15 @@ def _ellipsoid_restart(p1, p2, dims, N, raw, k_raw, side=(-1, 1.0)):
             wrong_side = True
             continue
         if oki[0] or (np.max(np.abs(mi["g"])) < _G_ACCEPT_STALLED
-                      and _psd(_dense_hessian(mi["Hd"][0], mi["Ho"][0], mi["cr"][0], mi["v"][0]))):
+                      and _psd_structured(mi["Hd"][0], mi["Ho"][0], mi["cr"][0], mi["v"][0], _PSD_RTOL)):
             # converged, or Newton stalled at round-off near the transition (same acceptance rule)
             found.append((float(mi["F"][0]), k, ti[0], mi))
             continue
         # nearly singular H (near the straight/wrapped transition): the damped solver's point, if
         # |dF/dth| < _G_ACCEPT_STALLED and H is positive semi-definite there (up to round-off)
-        md = _ellipsoid_model(t[None], P1, P2, D, W, N)
-        if np.max(np.abs(md["g"])) < _G_ACCEPT_STALLED and _psd(md["H"][0]):
+        md = _ellipsoid_model(t[None], P1, P2, D, W, N, dense=False)
+        if np.max(np.abs(md["g"])) < _G_ACCEPT_STALLED and _psd_structured(md["Hd"][0], md["Ho"][0], md["cr"][0],
+                                                                           md["v"][0], _PSD_RTOL):
             found.append((float(md["F"][0]), k, t, md))
     if found:
         _, k, th, m = min(found, key=lambda c: c[0])
