@@ -207,3 +207,33 @@ def test_sweep_steps_take_one_newton_iteration_on_a_smooth_stretch(iknee):
     res = isometric_sweep(iknee, IsometricTask("extension"), [45.0, 50.0, 51.0, 52.0, 53.0, 54.0]).results
     assert all(r.converged for r in res)
     assert [r.iterations for r in res[3:]] == [1, 1, 1]
+
+
+# ----------------------------------------------------------------------------------------------
+# passive paths
+
+def test_passive_flexion_tangent_is_the_problems_tangent(knee):
+    from knee3d.experiments.passive import flexion_tangent
+    phi, load = np.radians(40.0), TibialLoad(compression_N=20.0)
+    data = knee.create_data()
+    res = solve_equilibrium(knee, phi, load, data=data)
+    problem = knee.problem(phi, load)
+    dz = problem.tangent(problem.evaluate(data, res.z), "tibia_flexion")
+    # (the re-evaluation's contact points come from their own inner solve: 2e-10 relative measured)
+    np.testing.assert_allclose(flexion_tangent(res), dz, rtol=1e-8)
+
+
+def test_passive_path_from_predictions_is_the_path_from_the_last_pose(knee, monkeypatch):
+    """0-60 deg every 5 deg and a 15-deg gap (bridged at 10 deg at most): the Hermite-predicted
+    starts reach the equilibria the last-pose starts reach (to the solver's tolerance: 1e-9 m /
+    rad here), in fewer Newton iterations."""
+    import knee3d.experiments.passive as passive
+    angles = [0.0, 5.0, 10.0, 15.0, 20.0, 35.0, 40.0, 45.0, 60.0]
+    predicted = passive.passive_path(knee, angles)
+    monkeypatch.setattr(passive, "PATH_PREDICTOR", "last")
+    last = passive.passive_path(knee, angles)
+    assert all(r.converged for r in predicted.results + last.results)
+    for a, b in zip(predicted.results, last.results):
+        assert np.abs(a.z - b.z).max() < 1e-9
+    its = [sum(r.iterations for r in p.results) for p in (predicted, last)]
+    assert its[0] < its[1]

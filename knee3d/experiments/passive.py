@@ -25,7 +25,8 @@ from ..equilibrium import (FREE, SEATED_GRAVITY, EquilibriumResult, PassiveKnee,
                            solve_equilibrium, solve_with_continuation)
 from ..errors import Knee3dError
 from ..model import KneeData
-from ..problems import ContinuationRules, continuation
+from ..kinematics import FLEXION
+from ..problems import ContinuationRules, continuation, predict
 
 MIN_FLEXION_DEG = 0.0
 MAX_FLEXION_DEG = 120.0
@@ -101,31 +102,62 @@ class PassiveSweep:
     knee: PassiveKnee | None = field(default=None, repr=False)
 
 
-def _continuation_start(knee, angle_rad, x, last_angle_rad, conditions, opts, max_gap_deg=10.0, data=None):
+def _continuation_start(knee, angle_rad, x, last_angle_rad, conditions, opts, max_gap_deg=10.0, data=None,
+                        history=None):
     """Walk from the last converged angle to ``angle_rad`` in steps <= ``max_gap_deg`` (a scheduled
-    continuation; where a step fails, the last converged pose is the start)."""
+    continuation under the preload alone; where a step fails, the last converged pose is the start).
+    ``history``: the walk's [(angle, x, dx/dphi)] so far, whose last is ``(last_angle_rad, x)``:
+    then each step starts from the :data:`PATH_PREDICTOR` prediction, and the history comes back
+    extended. Returns the start (and, with ``history``, the extended history)."""
     if x is None:
-        return None
+        return x if history is None else (x, history)
     gap = np.degrees(abs(angle_rad - last_angle_rad))
     n = int(np.ceil(gap / max_gap_deg))
     schedule = tuple(np.linspace(last_angle_rad, angle_rad, n + 1)[1:-1])
     if not schedule:
-        return x
+        return x if history is None else (x, history)
+    predicted = history is not None
     path = continuation(lambda a, y: solve_equilibrium(knee, a, conditions.base_load(), y, conditions.gravity_vector,
                                                        opts, data=data),
-                        [(last_angle_rad, x)], angle_rad, ContinuationRules(schedule=schedule, predictor="last"))
-    return path.last_z
+                        history[-2:] if predicted else [(last_angle_rad, x)], angle_rad,
+                        ContinuationRules(schedule=schedule, predictor=PATH_PREDICTOR if predicted else "last"),
+                        tangent=(lambda a, res: flexion_tangent(res)) if predicted else None)
+    if not predicted:
+        return path.last_z
+    return path.last_z, [(t, z, dz) for (t, z), dz in zip(path.history, path.tangents)]
+
+
+def flexion_tangent(result: EquilibriumResult) -> np.ndarray | None:
+    """dx/dphi of a converged passive equilibrium (the five free coordinates per rad of flexion):
+    -(dr/dx)^-1 dr/dphi from the generalized-force derivative its state holds (no evaluation; the
+    passive problem's :meth:`~knee3d.problems.EquilibriumProblem.tangent`). None if not converged."""
+    if not result.converged or result.state is None or result.state.generalized_force_derivative is None:
+        return None
+    D = result.state.generalized_force_derivative
+    return -np.linalg.solve(D[np.ix_(FREE, FREE)], D[FREE, FLEXION])
+
+
+# along a path each angle starts from the cubic Hermite prediction through the two previous
+# equilibria and their tangents (a tangent step from one); where that start fails, from the last
+# equilibrium
+PATH_PREDICTOR = "hermite"
 
 
 def passive_path(knee: PassiveKnee, flexion_deg, conditions: PassiveConditions = PassiveConditions(),
                  options: SolverOptions = SolverOptions(), progress: Callable | None = None,
                  load: TibialLoad = TibialLoad(), data: KneeData | None = None) -> PassiveSweep:
-    """Equilibria under the preload (plus ``load``) at each angle, by continuation from 0 deg."""
+    """Equilibria under the preload (plus ``load``) at each angle, by continuation from 0 deg: each
+    angle from the prediction (:data:`PATH_PREDICTOR`) of the previous equilibria, retried from
+    the last equilibrium where that fails. (With an extra ``load``, angles more than 10 deg apart
+    are bridged under the preload alone, from the last pose as before, and the angle's solve starts
+    from the bridge's end.)"""
     angles = check_flexion_angles(flexion_deg)
     data = knee.create_data() if data is None else data
     results = []
     x, last = None, 0.0
+    history = []  # the walk's converged (angle, x, dx/dphi)
     total = conditions.base_load() + load
+    unloaded = load == TibialLoad()
     for a in angles:
         rad = np.radians(a)
         if x is None and a > 10.0:
@@ -134,10 +166,22 @@ def passive_path(knee: PassiveKnee, flexion_deg, conditions: PassiveConditions =
                                    data=data)
             if r0.converged:
                 x, last = r0.q[FREE], 0.0
-        x = _continuation_start(knee, rad, x, last, conditions, options, data=data)
-        res = solve_with_continuation(knee, rad, total, x, conditions.gravity_vector, options, data=data)
+                history = [(0.0, x, flexion_tangent(r0))]
+        if unloaded and history:
+            start, history = _continuation_start(knee, rad, x, last, conditions, options, data=data, history=history)
+        else:
+            start = _continuation_start(knee, rad, x, last, conditions, options, data=data)
+        res = None
+        bridged = not unloaded and start is not x
+        if history and not bridged and abs(rad - history[-1][0]) > 1e-12:
+            res = solve_with_continuation(knee, rad, total, predict([h[:2] for h in history[-2:]], rad, PATH_PREDICTOR,
+                                                                    [h[2] for h in history[-2:]]),
+                                          conditions.gravity_vector, options, data=data)
+        if res is None or not res.converged:
+            res = solve_with_continuation(knee, rad, total, start, conditions.gravity_vector, options, data=data)
         if res.converged:
             x, last = res.q[FREE], rad
+            history = history[-1:] + [(rad, x, flexion_tangent(res))]
         results.append(res)
         if progress:
             progress(1)
