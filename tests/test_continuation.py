@@ -237,3 +237,30 @@ def test_passive_path_from_predictions_is_the_path_from_the_last_pose(knee, monk
         assert np.abs(a.z - b.z).max() < 1e-9
     its = [sum(r.iterations for r in p.results) for p in (predicted, last)]
     assert its[0] < its[1]
+
+
+# ----------------------------------------------------------------------------------------------
+# muscle calibration trials
+
+def test_calibration_trials_start_from_the_tangent_prediction(params, monkeypatch):
+    """A trial's equilibria, from the accepted point's tangent prediction z + dz/dx (x - x0), are the
+    ones reached from the accepted equilibria themselves (1e-9: m, rad; N relative), in fewer
+    Newton iterations."""
+    import knee3d.experiments.muscle_calibration as mc
+    from knee3d.muscle_parameters import base_muscle_file
+    model = mc.TorqueModel(params, load_muscle_set(base_muscle_file()), load_patellofemoral(), [45.0])
+    x = np.ones(len(mc.PARAMETER_NAMES))
+    _, trial = model.solve(x)
+    model.accept(trial)
+    model.jacobian(trial)
+    x_new = x.copy()
+    x_new[:2] = (1.1, 0.9)
+    predicted = model.solve(x_new)[1][2]
+    monkeypatch.setattr(model, "tangents", None)  # no tangents: from the accepted equilibria
+    plain = model.solve(x_new)[1][2]
+    for task in mc.TASKS:
+        a, b = predicted[task][0], plain[task][0]
+        assert a.converged and b.converged
+        scale = np.concatenate([np.ones(11), np.full(4, np.abs(b.z[11:]).max())])
+        assert np.all(np.abs(a.z - b.z) <= 1e-9 * scale)
+        assert a.iterations < b.iterations, task

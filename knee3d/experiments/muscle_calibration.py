@@ -22,8 +22,10 @@ muscle force patterns are predictions.
 The fit is Levenberg-Marquardt with a capped step and the exact Jacobian of the torques: at each
 converged equilibrium, d(torque)/d(parameter) = d(torque)/dz dz/dp with dz/dp from the implicit
 function theorem (solver Jacobian; the muscle parameters enter the residual only through the Hill
-tendon forces F, dR/dp = -dF/dp dL/dq). Each trial re-solves every angle warm-started from the
-last accepted point's equilibria (a continuation sweep for a task where a warm start fails); a
+tendon forces F, dR/dp = -dF/dp dL/dq). Each trial re-solves every angle by a continuation in the
+scales from the last accepted point's equilibria: from their tangent prediction z + dz/dp (p - p0)
+(dz/dp from that point's Jacobian), retried from the equilibria themselves (a continuation sweep
+for a task where both fail); a
 trial at which some angle still fails is rejected (the step is halved) and counted in the report.
 The fitted muscles are checked at the end by fresh continuation sweeps.
 """
@@ -44,7 +46,12 @@ from ..isometric import (IsometricKnee, IsometricTask, equilibrium_sensitivity, 
                          torque_gradient)
 from ..muscle_parameters import ANGLE_DEPENDENT, EXTENSORS, FLEXORS
 from ..muscles import HillModel, MuscleSolveError
+from ..problems import ContinuationRules, continuation
 from .isometric import isometric_sweep, jumped
+
+# a trial's angle: one solve from the accepted equilibrium's tangent prediction, retried from the
+# accepted equilibrium itself; no intermediate scales (a failure re-sweeps the task)
+TRIAL_CONTINUATION = ContinuationRules(max_failures=0, predictor="tangent", retry_from_last=True)
 
 # one force scale for the extensors, one for the flexors with TFL (muscle_parameters.MUSCLE_GROUPS)
 FORCE_GROUPS = {"extensors": EXTENSORS, "flexors": FLEXORS + ANGLE_DEPENDENT}
@@ -187,12 +194,17 @@ def activity_residuals(trial):
 def torque_derivatives(knee: IsometricKnee, result) -> np.ndarray:
     """d(torque)/dx (n_x,) at a converged equilibrium, x = the calibration scales at the knee's
     current muscles (implicit function theorem, see the module docstring)."""
+    return _derivatives(knee, result)[0]
+
+
+def _derivatives(knee, result):
+    """(d(torque)/dx (n_x,), dz/dx (15, n_x)) relative to the knee's current muscles."""
     st = result.state  # (the solution's own muscle paths: L and r = -dL/dq)
     dF = tendon_force_parameter_derivatives(knee.hill, knee.muscle_set, st.muscle_lengths, st.activation)
     dR = np.zeros((15, dF.shape[1]))
     dR[:12] = st.muscle_moment_arms.T @ dF  # tau_m = -F dL/dq = F r
     dz = equilibrium_sensitivity(knee, result, dR)
-    return torque_gradient(knee, result) @ dz
+    return torque_gradient(knee, result) @ dz, dz
 
 
 class TorqueModel:
@@ -205,6 +217,7 @@ class TorqueModel:
         self.angles = np.asarray(angles, float)
         self.options = options
         self.accepted = None  # (x, knee, results per task)
+        self.tangents = None  # (trial, {task: [dz/dx per angle or None]}): from jacobian(trial)
         self.failed = 0
         # one data per task: every trial's knee has the same elements (with_muscles shares the paths), so
         # its warm starts carry from one trial to the next as they did within a sweep
@@ -223,8 +236,10 @@ class TorqueModel:
             res = None
             if prev is not None:
                 res = []
-                for r in prev:
-                    res.append(self._warm(knee, t, r))
+                tangents = (self.tangents[1][task] if self.tangents is not None and self.tangents[0] is self.accepted
+                            else [None] * len(prev))
+                for r, dz_dx in zip(prev, tangents):
+                    res.append(self._warm(knee, t, r, None if dz_dx is None else dz_dx @ (x - self.accepted[0])))
                     if not res[-1].converged and not cold_fallback:  # the trial is rejected anyway
                         res += [failed_result(knee, t, p.flexion_rad, p.z, "not tried: an earlier angle failed")
                                 for p in prev[len(res):]]
@@ -238,26 +253,45 @@ class TorqueModel:
         self.failed += sum(int(np.sum(~np.isfinite(v))) for v in torques.values())
         return torques, (x, knee, out)
 
-    def _warm(self, knee, task, prev):
-        try:
-            res = solve_isometric(knee, task, prev.flexion_rad, prev.z, activation=prev.state.activation,
-                                  options=self.options, data=self.data[task.name])
-        except (ContactError, MuscleSolveError) as exc:
-            return failed_result(knee, task, prev.flexion_rad, prev.z, str(exc))
-        if res.converged and jumped(res.z, prev.z):  # another branch: let the continuation sweep decide
+    def _warm(self, knee, task, prev, dz_dt=None):
+        """The trial's equilibrium at ``prev``'s angle (:data:`TRIAL_CONTINUATION` from ``prev``,
+        ``dz_dt``: its change per unit of the step to the trial's scales, or None)."""
+        def solve(_, z0):
+            try:
+                return solve_isometric(knee, task, prev.flexion_rad, z0, activation=prev.state.activation,
+                                       options=self.options, data=self.data[task.name])
+            except (ContactError, MuscleSolveError) as exc:
+                return failed_result(knee, task, prev.flexion_rad, prev.z, str(exc))
+
+        path = continuation(solve, [(0.0, prev.z, dz_dt)], 1.0, TRIAL_CONTINUATION,
+                            accept=lambda res, _: not jumped(res.z, prev.z))
+        res = path.result
+        if res.converged and not path.reached:  # another branch: let the continuation sweep decide
             return failed_result(knee, task, prev.flexion_rad, prev.z, "warm start jumped to another branch")
         return res
 
     def accept(self, trial):
         self.accepted = trial
 
-    @staticmethod
-    def jacobian(trial):
+    def jacobian(self, trial):
         """d(torque)/dx per task (n_angles, n_x) at a trial of :meth:`solve` (NaN rows where it failed).
-        The scales are relative to the base muscles: d/dx_k = (1/x_k) d/d(relative change at x)."""
+        The scales are relative to the base muscles: d/dx_k = (1/x_k) d/d(relative change at x).
+        (dz/dx at each angle is kept: the tangent prediction of the next trials from this one.)"""
         x, knee, results = trial
-        return {task: np.array([torque_derivatives(knee, r) / x if r.converged else np.full(len(x), np.nan)
-                                for r in results[task]]) for task in TASKS}
+        out, tangents = {}, {}
+        for task in TASKS:
+            rows, tangents[task] = [], []
+            for r in results[task]:
+                if r.converged:
+                    dtorque, dz = _derivatives(knee, r)
+                    rows.append(dtorque / x)
+                    tangents[task].append(dz / x)
+                else:
+                    rows.append(np.full(len(x), np.nan))
+                    tangents[task].append(None)
+            out[task] = np.array(rows)
+        self.tangents = (trial, tangents)
+        return out
 
 
 def model_torques(params, muscle_set, pf_geometry, angles, options=SolverOptions()):
