@@ -9,7 +9,9 @@
 2. Throughput of a Morris study (ligaments-contact, r trajectories, 0-90 deg in 10 deg steps): equilibria solved
    per second with 1 and 2 dask workers (local cluster, one thread per worker), against the same
    samples solved with scipy.optimize.root (hybr, finite-difference Jacobian, same start, same scaled
-   residual; see bench_isometric.py) on the same workers.
+   residual; see bench_isometric.py) on the same workers, with the Newton study's overhead per task
+   from dask's task stream (bench_distributed.py: the same study on worker processes beside a serial
+   run, per-task compute, overhead and dispatch gap, batch sizes).
 
 The machine has 2 cores: with 2 workers nothing else should run (the load average is printed).
 """
@@ -63,7 +65,8 @@ def bench_local(model, angle):
 
 
 def bench_throughput(model, samples, workers_list):
-    from dask.distributed import Client
+    from bench_distributed import task_stream_figures
+    from dask.distributed import Client, get_task_stream
     space = space_from_dict({"parameters": __import__("tomllib").loads(
         resolve_space_path("ligaments-contact").read_text())["parameters"]}, model)
     angles = tuple(float(a) for a in range(0, 91, 10))  # the extension sweep of the judged study
@@ -80,15 +83,18 @@ def bench_throughput(model, samples, workers_list):
                 line = []
                 for solver in ("newton", "hybr"):
                     spec = StudySpec("morris", "extension", angles, samples=samples, solver=solver)
-                    run = run_study(model, space, spec, root / f"{solver}-{w}", client=client, nominal=nominal,
-                                    progress=False)
+                    with get_task_stream(client=client) as ts:
+                        run = run_study(model, space, spec, root / f"{solver}-{w}", client=client, nominal=nominal,
+                                        progress=False)
                     n = run.computed * len(angles)
                     ok = sum(r["converged"] is True for rows in run.rows.values() for r in rows)
-                    line.append((solver, n / run.seconds, run.seconds, ok, n))
-                (_, r1, t1, ok1, n1), (_, r2, t2, ok2, n2) = line
+                    line.append((solver, n / run.seconds, run.seconds, ok, n, task_stream_figures(ts.data, run.seconds, w)))
+                (_, r1, t1, ok1, n1, f1), (_, r2, t2, ok2, n2, _) = line
                 print(f"  {w} worker(s): Newton, exact Jacobian {r1:.1f} solves/s ({t1:.1f} s, {ok1}/{n1} converged)"
                       f" | scipy hybr FD-Jacobian {r2:.1f} solves/s ({t2:.1f} s, {ok2}/{n2} converged)"
                       f"  -> {r1 / r2:.1f}x")
+                print(f"    (Newton: {f1[0]} tasks of one sample, {f1[1] * 1e3:.1f} ms compute and {f1[2] * 1e3:.1f} ms "
+                      f"overhead per task (wall x workers - compute), bench_distributed.py)")
             finally:
                 client.close()
                 cluster.close()

@@ -7,8 +7,8 @@ parameters. Every sample is then solved angle by angle from the nominal solution
 including TFL's classification, is held fixed across samples, as in the derivatives), and with the
 inner solvers' warm starts reset to the nominal state: a sample's result is then a function of its
 parameters only, whatever process solves it and whatever it solved before. If the direct solve
-fails, the parameters are moved from nominal to the sample's values in steps (halving on failure,
-down to 1/64); a sample that still fails is a row with its status and message.
+fails, the parameters are moved from nominal to the sample's values in steps (secant predictor,
+halving on failure, down to 1/64); a sample that still fails is a row with its status and message.
 """
 
 from __future__ import annotations
@@ -128,9 +128,10 @@ class StudyContext:
     options: SolverOptions = SolverOptions()
 
 
-# parameter continuation: half of the way first, halved on failure down to 1/64 of it
+# parameter continuation: half of the way first, halved on failure down to 1/64 of it; each step from
+# the secant through the last two solutions (from the last one on the first step)
 PARAMETER_CONTINUATION = ContinuationRules(first_step=0.5, min_step=MIN_CONTINUATION_STEP, max_failures=None,
-                                           predictor="last")
+                                           predictor="secant")
 
 
 def _solve_newton(knee, values, ctx, i):
