@@ -264,3 +264,32 @@ def test_calibration_trials_start_from_the_tangent_prediction(params, monkeypatc
         scale = np.concatenate([np.ones(11), np.full(4, np.abs(b.z[11:]).max())])
         assert np.all(np.abs(a.z - b.z) <= 1e-9 * scale)
         assert a.iterations < b.iterations, task
+
+
+def test_angle_step_control_at_coarse_spacing(iknee, monkeypatch):
+    """Flexion every 10 deg: the step control (predicted error above twice a Newton step's limit:
+    shorter steps) reaches the equilibria of the walk without it (1e-7: m, rad; N relative), with
+    fewer Newton iterations than the failed-and-halved steps it replaces (measured 104 -> 67)."""
+    import dataclasses
+
+    import knee3d.experiments.isometric as iso
+    angles = np.arange(0.0, 91.0, 10.0)
+    counted = []  # the Newton iterations of every angle solve (retries and shortened steps included)
+    orig = iso.solve_with_tangent
+
+    def counting(*args, **kw):
+        res, dz = orig(*args, **kw)
+        counted.append(res.iterations)
+        return res, dz
+
+    monkeypatch.setattr(iso, "solve_with_tangent", counting)
+    controlled = iso.isometric_sweep(iknee, IsometricTask("flexion"), angles).results
+    with_control = sum(counted)
+    counted.clear()
+    monkeypatch.setattr(iso, "ANGLE_CONTINUATION", dataclasses.replace(iso.ANGLE_CONTINUATION, error_tol=None, grow=1.0))
+    plain = iso.isometric_sweep(iknee, IsometricTask("flexion"), angles).results
+    assert all(r.converged for r in controlled + plain)
+    for a, b in zip(controlled, plain):
+        scale = np.concatenate([np.ones(11), np.full(4, np.abs(b.z[11:]).max())])
+        assert np.all(np.abs(a.z - b.z) <= 1e-7 * scale)
+    assert with_control < sum(counted)

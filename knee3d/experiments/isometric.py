@@ -5,7 +5,8 @@ is raised from a start with the tibia at its passive equilibrium and the patella
 groove (``ACTIVATION_CONTINUATION``: half of it, then all of it, a failed step halved); along the
 sweep each angle starts from the cubic Hermite prediction through the two previous solutions and
 their tangents dz/dphi (taken from each solve's last Newton evaluation), with the angle step halved
-(down to 1/8 of it, ``ANGLE_CONTINUATION``) when a solve fails. Both directions of a sweep start
+(down to 1/8 of it, ``ANGLE_CONTINUATION``) when a solve fails and shortened beforehand where the
+predicted error is large. Both directions of a sweep start
 from the warm starts (contact points, wrap geodesics) the first angle left.
 Where both fail, the antagonist homotopy is tried: the equilibrium with the antagonists at a small
 activation (0.05, which loads a slack quadriceps in the flexion task), followed down to the task's own
@@ -244,8 +245,14 @@ def jumped(z_new, z_predicted) -> bool:
 
 # angle steps: the whole way to the next angle from the cubic Hermite prediction through the two
 # previous solutions and their tangents (retried from the last solution), halved at most three
-# times; the antagonist homotopy before the last failure
-ANGLE_CONTINUATION = ContinuationRules(max_failures=3, predictor="hermite", retry_from_last=True)
+# times; the antagonist homotopy before the last failure. Step control: a step whose predicted
+# error (Hermite against tangent prediction) exceeds twice a Newton step's limit (ANGLE_ERROR_SCALE:
+# 2 mm, 0.05 rad, and 100 N for the forces) is shortened before it is tried, and doubled after a
+# success. (0-90 deg, both tasks: at 1- and 5-deg spacing it changes nothing; at 10-deg spacing it
+# trades failed steps for shorter ones: 148 -> 116 Newton iterations.)
+ANGLE_CONTINUATION = ContinuationRules(max_failures=3, predictor="hermite", retry_from_last=True, grow=2.0,
+                                       error_tol=2.0)
+ANGLE_ERROR_SCALE = np.array([2e-3] * 3 + [0.05] * 2 + [2e-3] * 3 + [0.05] * 3 + [100.0] * 4)
 
 
 def _continue(knee, task, history, rad, options, max_halvings=3, data: KneeData | None = None):
@@ -264,7 +271,8 @@ def _continue(knee, task, history, rad, options, max_halvings=3, data: KneeData 
     path = continuation(solve, list(history[-2:]), rad, rules,
                         accept=lambda res, z_pred: not jumped(res.z, z_pred),
                         fallback=lambda a: antagonist_homotopy(knee, task, a, options, data),
-                        tangent=lambda a, res: next((dz for r, dz in reversed(solved) if r is res), None))
+                        tangent=lambda a, res: next((dz for r, dz in reversed(solved) if r is res), None),
+                        error_scale=ANGLE_ERROR_SCALE)
     res = path.result
     if path.reached:
         return res, path.last_tangent
