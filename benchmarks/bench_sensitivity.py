@@ -88,7 +88,8 @@ def bench_throughput(model, samples, workers_list):
                                         progress=False)
                     n = run.computed * len(angles)
                     ok = sum(r["converged"] is True for rows in run.rows.values() for r in rows)
-                    line.append((solver, n / run.seconds, run.seconds, ok, n, task_stream_figures(ts.data, run.seconds, w)))
+                    figures = task_stream_figures(ts.data, run.seconds, w)
+                    line.append((solver, n / run.seconds, run.seconds, ok, n, figures))
                 (_, r1, t1, ok1, n1, f1), (_, r2, t2, ok2, n2, _) = line
                 print(f"  {w} worker(s): Newton, exact Jacobian {r1:.1f} solves/s ({t1:.1f} s, {ok1}/{n1} converged)"
                       f" | scipy hybr FD-Jacobian {r2:.1f} solves/s ({t2:.1f} s, {ok2}/{n2} converged)"

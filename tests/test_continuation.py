@@ -46,7 +46,8 @@ def test_passive_tangent_is_the_derivative_of_the_solved_pose(knee):
     assert np.abs(dz - fd).max() <= 1e-6 * np.abs(dz).max()
     # the implicit derivative with dr/dphi by central differences of the residual at fixed z
     data = knee.create_data()
-    dr = (knee.problem(phi + H, load).evaluate(data, sol.z).r - knee.problem(phi - H, load).evaluate(data, sol.z).r) / (2 * H)
+    dr = (knee.problem(phi + H, load).evaluate(data, sol.z).r
+          - knee.problem(phi - H, load).evaluate(data, sol.z).r) / (2 * H)
     assert np.abs(implicit_derivative(sol, dr[:, None])[:, 0] - dz).max() <= 1e-6 * np.abs(dz).max()
 
 
@@ -62,7 +63,8 @@ def test_isometric_tangent_is_the_derivative_of_the_solved_equilibrium(iknee):
     for block in iknee.problem(phi, act).unknown_blocks:
         s = block.slice
         assert np.abs(dz[s] - fd[s]).max() <= 1e-6 * np.abs(dz[s]).max(), block.name
-    dr = (iknee.problem(phi + H, act).evaluate(data, sol.z).r - iknee.problem(phi - H, act).evaluate(data, sol.z).r) / (2 * H)
+    dr = (iknee.problem(phi + H, act).evaluate(data, sol.z).r
+          - iknee.problem(phi - H, act).evaluate(data, sol.z).r) / (2 * H)
     assert np.abs(implicit_derivative(sol, dr[:, None])[:, 0] - dz).max() <= 1e-6 * np.abs(dz).max()
 
 
@@ -119,21 +121,20 @@ def test_step_control_by_predicted_error():
     whole way, 0.9, predicts an error of 0.81), and each start is the exact Hermite value."""
     calls = []
     rules = ContinuationRules(predictor="hermite", error_tol=0.01)
-    path = continuation(_parabola_solver(calls), [(0.0, np.zeros(1), np.zeros(1)), (0.1, np.array([0.01]), np.array([0.2]))],
-                        1.0, rules, tangent=lambda t, r: np.array([2 * t]))
+    start = [(0.0, np.zeros(1), np.zeros(1)), (0.1, np.array([0.01]), np.array([0.2]))]
+    path = continuation(_parabola_solver(calls), start, 1.0, rules, tangent=lambda t, r: np.array([2 * t]))
     assert path.reached and path.solves == 9
     assert [t for t, _ in calls] == pytest.approx(np.arange(2, 11) / 10)
     assert [z for _, z in calls] == pytest.approx((np.arange(2, 11) / 10) ** 2)
     assert path.last_tangent == pytest.approx([2.0])
     # without the control: the whole way in one solve, from the same (exact) prediction
     calls.clear()
-    start = [(t, z, dz) for (t, z), dz in zip(path.history[:2], path.tangents[:2])]
-    free = continuation(_parabola_solver(calls), start, 1.0, ContinuationRules(predictor="hermite"))
+    first = [(t, z, dz) for (t, z), dz in zip(path.history[:2], path.tangents[:2])]
+    free = continuation(_parabola_solver(calls), first, 1.0, ContinuationRules(predictor="hermite"))
     assert free.solves == 1 and calls == [(1.0, pytest.approx(1.0))]
     # a per-unknown scale: the same estimate in units of 0.1 needs steps sqrt(10) times shorter
     calls.clear()
-    continuation(_parabola_solver(calls), [(0.0, np.zeros(1), np.zeros(1)), (0.1, np.array([0.01]), np.array([0.2]))],
-                 0.2, rules, tangent=lambda t, r: np.array([2 * t]), error_scale=0.1)
+    continuation(_parabola_solver(calls), start, 0.2, rules, tangent=lambda t, r: np.array([2 * t]), error_scale=0.1)
     assert calls[0][0] == pytest.approx(0.1 + 0.1 / np.sqrt(10))
 
 
@@ -286,7 +287,8 @@ def test_angle_step_control_at_coarse_spacing(iknee, monkeypatch):
     controlled = iso.isometric_sweep(iknee, IsometricTask("flexion"), angles).results
     with_control = sum(counted)
     counted.clear()
-    monkeypatch.setattr(iso, "ANGLE_CONTINUATION", dataclasses.replace(iso.ANGLE_CONTINUATION, error_tol=None, grow=1.0))
+    monkeypatch.setattr(iso, "ANGLE_CONTINUATION",
+                        dataclasses.replace(iso.ANGLE_CONTINUATION, error_tol=None, grow=1.0))
     plain = iso.isometric_sweep(iknee, IsometricTask("flexion"), angles).results
     assert all(r.converged for r in controlled + plain)
     for a, b in zip(controlled, plain):

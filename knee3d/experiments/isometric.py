@@ -6,8 +6,8 @@ groove (``ACTIVATION_CONTINUATION``: half of it, then all of it, a failed step h
 sweep each angle starts from the cubic Hermite prediction through the two previous solutions and
 their tangents dz/dphi (taken from each solve's last Newton evaluation), with the angle step halved
 (down to 1/8 of it, ``ANGLE_CONTINUATION``) when a solve fails and shortened beforehand where the
-predicted error is large. Both directions of a sweep start
-from the warm starts (contact points, wrap geodesics) the first angle left.
+predicted error is large. Both directions of a sweep start from the warm starts (contact points,
+wrap geodesics) the first angle left.
 Where both fail, the antagonist homotopy is tried: the equilibrium with the antagonists at a small
 activation (0.05, which loads a slack quadriceps in the flexion task), followed down to the task's own
 activation; only that final equilibrium counts. A failed angle is reported as such (its row says
@@ -174,8 +174,8 @@ def _activation_continuation(knee, task, flexion_rad, options, data=None, with_t
     tangents = {}
 
     def solve(s, z):
-        res, tangents[s] = solve_with_tangent(knee, task, flexion_rad, _force_guess(knee, z, flexion_rad, act * s, data),
-                                              act * s, options, data)
+        start = _force_guess(knee, z, flexion_rad, act * s, data)
+        res, tangents[s] = solve_with_tangent(knee, task, flexion_rad, start, act * s, options, data)
         return res
 
     path = continuation(solve, [(0.0, z)], 1.0, ACTIVATION_CONTINUATION)
