@@ -146,9 +146,9 @@ EIGHT_STEPS = ContinuationRules(schedule=(0.02, 0.05, 0.1, 0.2, 0.35, 0.55, 0.8,
 
 @pytest.mark.parametrize("task", ["extension", "flexion"])
 def test_adaptive_seed_reaches_the_eight_step_equilibrium(iknee, task, monkeypatch):
-    """The first angle's activation continuation (half, then all of the activation) reaches the
-    equilibrium of the fixed 8-step schedule at the sweeps' and CLI's start angles: pose and forces
-    to 1e-7 relative (multipliers relative to their largest), in at most 3 solves."""
+    """The first angle's activation continuation (all of the activation at once, halved on failure)
+    reaches the equilibrium of the fixed 8-step schedule at the sweeps' and CLI's start angles: pose
+    and forces to 1e-7 relative (pose floored at 1e-3, forces relative to their largest)."""
     import knee3d.experiments.isometric as iso
     for deg in (0.0, 45.0, 90.0):
         phi = np.radians(deg)
@@ -162,7 +162,7 @@ def test_adaptive_seed_reaches_the_eight_step_equilibrium(iknee, task, monkeypat
         assert np.all(np.abs(adaptive.z - fixed.z) <= 1e-7 * scale), (deg, np.abs(adaptive.z - fixed.z) / scale)
 
 
-def test_seed_takes_two_activation_steps(iknee):
+def test_seed_takes_the_full_activation_at_once(iknee):
     import knee3d.experiments.isometric as iso
     calls = []
     orig = iso.solve_with_tangent
@@ -176,7 +176,7 @@ def test_seed_takes_two_activation_steps(iknee):
         res = iso.solve_first_angle(iknee, IsometricTask("extension"), np.radians(45.0), data=iknee.create_data())
     finally:
         iso.solve_with_tangent = orig
-    assert res.converged and calls == [0.5, 1.0]
+    assert res.converged and calls == [1.0]
 
 
 def test_each_branch_starts_from_the_first_angles_warm_starts(iknee, monkeypatch):

@@ -2,7 +2,7 @@
 
 Continuation (:func:`knee3d.problems.continuation`): at the first angle the agonists' activation
 is raised from a start with the tibia at its passive equilibrium and the patella seated on the
-groove (``ACTIVATION_CONTINUATION``: half of it, then all of it, a failed step halved); along the
+groove (``ACTIVATION_CONTINUATION``: all of it at once, a failed step halved); along the
 sweep each angle starts from the cubic Hermite prediction through the two previous solutions and
 their tangents dz/dphi (taken from each solve's last Newton evaluation), with the angle step halved
 (down to 1/8 of it, ``ANGLE_CONTINUATION``) when a solve fails and shortened beforehand where the
@@ -29,10 +29,11 @@ from ..patellofemoral import seat_patella
 from ..problems import ContinuationRules, Status, continuation, newton, predict
 from .passive import check_flexion_angles
 
-# the first angle's activation: half of it first, then (doubled) all of it; a failed step is halved,
-# down to 1 % of the activation (each solve starts from the last pose with its forces re-guessed)
-ACTIVATION_CONTINUATION = ContinuationRules(first_step=0.5, grow=2.0, max_failures=None, min_step=0.01,
-                                            predictor="last")
+# the first angle's activation: all of it at once; a failed step is halved (and doubled after a
+# success), down to 1 % of the activation; each solve starts from the last pose with its forces
+# re-guessed. (Both tasks at 0-100 deg: one solve of 7-14 Newton iterations; half and then all of it
+# took 10-24, the former fixed schedule of 8 steps 41-58.)
+ACTIVATION_CONTINUATION = ContinuationRules(grow=2.0, max_failures=None, min_step=0.01, predictor="last")
 MAX_FLEXION_DEG = 100.0
 
 
