@@ -10,7 +10,8 @@ study's context reaches each worker once, through a worker plugin; a task is one
 Per run: solves per second, and from dask's task stream (``get_task_stream``: when each task
 computed on its worker):
 
-* compute: the mean time a task spent in ``run_batch`` on its worker;
+* compute: the mean (and median) time a task spent in ``run_batch`` on its worker (a worker's
+  first task also loads the compiled kernels from numba's cache);
 * overhead per task: (wall time x workers - sum of the tasks' compute) / tasks, i.e. the worker time
   per task not spent solving (dispatch, (de)serialization, result transfer, the client's writes,
   the workers' start-up and idle tail of the run);
@@ -43,8 +44,9 @@ def morris_space(model):
                             ["parameters"]}, model)
 
 
-def task_stream_figures(records, wall_s, workers):
-    """(tasks, mean compute s, overhead per task s, mean gap s) from dask task-stream records."""
+def task_stream_figures(records, wall_s, workers, first=False):
+    """(tasks, mean compute s, overhead per task s, mean gap s) from dask task-stream records; with
+    ``first`` also (median compute s, the compute of each worker's first task s, mean)."""
     spans = {}
     compute = []
     for rec in records:
@@ -54,13 +56,16 @@ def task_stream_figures(records, wall_s, workers):
                 spans.setdefault(rec.get("worker"), []).append((ss["start"], ss["stop"]))
     n = len(compute)
     if n == 0:
-        return 0, float("nan"), float("nan"), float("nan")
+        return (0, float("nan"), float("nan"), float("nan")) + ((float("nan"), float("nan")) if first else ())
     gaps = []
     for s in spans.values():
         s.sort()
         gaps += [b[0] - a[1] for a, b in zip(s, s[1:])]
     overhead = (wall_s * workers - sum(compute)) / n
-    return n, float(np.mean(compute)), overhead, float(np.mean(gaps)) if gaps else float("nan")
+    out = (n, float(np.mean(compute)), overhead, float(np.mean(gaps)) if gaps else float("nan"))
+    if first:
+        out += (float(np.median(compute)), float(np.mean([min(s)[1] - min(s)[0] for s in spans.values()])))
+    return out
 
 
 def run_on_cluster(model, space, spec, nominal, folder, workers, batch_size=1):
@@ -73,7 +78,7 @@ def run_on_cluster(model, space, spec, nominal, folder, workers, batch_size=1):
         with get_task_stream(client=client) as ts:
             run = run_study(model, space, spec, folder, client=client, nominal=nominal, progress=False,
                             batch_size=batch_size)
-        return (run, *task_stream_figures(ts.data, run.seconds, workers))
+        return (run, *task_stream_figures(ts.data, run.seconds, workers, first=True))
     finally:
         client.close()
         cluster.close()
@@ -106,13 +111,14 @@ def main():
               f"{serial.seconds / serial.computed * 1e3:.1f} ms per sample)")
         for w in workers_list:
             for b in batches:
-                run, tasks, compute, overhead, gap = run_on_cluster(model, space, spec, nominal, root / f"w{w}-b{b}",
-                                                                    w, b)
+                run, tasks, compute, overhead, gap, median, first = run_on_cluster(model, space, spec, nominal,
+                                                                                   root / f"w{w}-b{b}", w, b)
                 n = run.computed * len(ANGLES)
                 ok = sum(r["converged"] is True for rows in run.rows.values() for r in rows)
                 print(f"  {w} worker process(es), batches of {b}: {n / run.seconds:.1f} solves/s "
                       f"({run.seconds:.2f} s, {ok}/{n} converged); {tasks} tasks, compute {compute * 1e3:.1f} ms "
-                      f"per task, overhead {overhead * 1e3:.1f} ms per task "
+                      f"per task (median {median * 1e3:.1f} ms; a worker's first {first * 1e3:.0f} ms: it loads "
+                      f"the compiled kernels), overhead {overhead * 1e3:.1f} ms per task "
                       f"({overhead / (compute + overhead) * 100:.0f} % of a worker's time), "
                       f"gap between tasks {gap * 1e3:.2f} ms")
     finally:
