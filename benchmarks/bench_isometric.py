@@ -8,8 +8,9 @@ Figures (median of repeats, one core, compiled kernels already cached):
   patellofemoral contact, and the whole residual + exact Jacobian by the elements' methods
   (with their outputs) and by the model's compiled assembly (``knee3d.chain``: what Newton iterates on);
 * one warm-started isometric equilibrium (Newton with the exact Jacobian from the solution 1 deg
-  away), the same with every evaluation by the elements' methods, and the same solve with
-  scipy.optimize.root (hybr, finite-difference Jacobian, same start, same scaled residual);
+  away; its Newton steps compiled together with the assembly), the same with Newton's loop in
+  Python on the compiled assembly and with every evaluation by the elements' methods, and the same
+  solve with scipy.optimize.root (hybr, finite-difference Jacobian, same start, same scaled residual);
 * a 91-angle sweep (0-90 deg, continuation, ``isometric_sweep``) and the same 91 angles solved by
   scipy hybr, each from the previous angle's scipy solution (secant predictor as the sweep),
   with the activation of the Newton sweep at that angle.
@@ -24,6 +25,7 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):  # b
     os.environ.setdefault(_var, "1")
 
 import argparse  # noqa: E402
+import contextlib  # noqa: E402
 import statistics  # noqa: E402
 import time  # noqa: E402
 
@@ -37,6 +39,20 @@ from knee3d.muscle_parameters import load_muscle_set  # noqa: E402
 from knee3d.patellofemoral import load_patellofemoral  # noqa: E402
 from knee3d.equilibrium import SolverOptions  # noqa: E402
 from knee3d.problems import EquilibriumProblem  # noqa: E402
+
+
+@contextlib.contextmanager
+def _variant(name):
+    """The solver without its compiled Newton ("loop": Newton's own loop on the compiled assembly) or
+    without any compiled assembly ("elements"), for timing beside the default in the same run."""
+    saved = EquilibriumProblem.compiled_newton, EquilibriumProblem.solver_evaluate
+    EquilibriumProblem.compiled_newton = lambda self, data, z, options: None
+    if name == "elements":
+        EquilibriumProblem.solver_evaluate = lambda self, data, z: self.evaluate(data, z, compiled=False)
+    try:
+        yield
+    finally:
+        EquilibriumProblem.compiled_newton, EquilibriumProblem.solver_evaluate = saved
 
 
 def median_time(fn, n):
@@ -155,14 +171,12 @@ def main():
         t_sci, s = median_time(scipy_solve, rep)
         print(f"  warm-started equilibrium at 45 deg: {t_new * 1e3:7.2f} ms ({r.iterations} it, "
               f"converged={r.converged})")
-        compiled = EquilibriumProblem.solver_evaluate
-        EquilibriumProblem.solver_evaluate = lambda self, d, z: self.evaluate(d, z)  # the elements' methods only
-        try:
-            t_el, r_el = median_time(lambda: solve_isometric(knee, task, phi, base.z, activation=act, data=data), rep)
-        finally:
-            EquilibriumProblem.solver_evaluate = compiled
-        print(f"    the same with the elements' methods: {t_el * 1e3:7.2f} ms (max |dz| vs compiled "
-              f"{np.abs(r_el.z - r.z).max():.1e})")
+        for label, variant in (("Newton's loop in Python, compiled assembly", "loop"),
+                               ("every evaluation by the elements' methods", "elements")):
+            with _variant(variant):
+                t_v, r_v = median_time(lambda: solve_isometric(knee, task, phi, base.z, activation=act, data=data),
+                                       rep)
+            print(f"    the same, {label}: {t_v * 1e3:7.2f} ms (max |dz| {np.abs(r_v.z - r.z).max():.1e})")
         print(f"  scipy hybr FD-Jacobian, same start: {t_sci * 1e3:7.2f} ms ({nfev['n']} fev, success={s.success}, "
               f"max |dz| vs Newton {np.abs(s.x - r.z).max():.1e})")
         angles = np.arange(0, 91, 1.0)
@@ -171,6 +185,9 @@ def main():
         its = sum(x.iterations for x in sw.results)
         print(f"  91-angle {name} sweep (0-90 deg): {t_sw:6.3f} s ({ok}/91 converged, {its} Newton iterations, "
               f"{t_sw / 91 * 1e3:.2f} ms per angle)")
+        with _variant("elements"):
+            t_se, _ = median_time(lambda: isometric_sweep(knee, task, angles), 1)
+        print(f"    the same, every evaluation by the elements' methods: {t_se:6.3f} s")
         t_ss, (n_ok, n_fev) = median_time(lambda: scipy_sweep(knee, task, sw), 1)
         print(f"  same 91 angles with scipy hybr FD-Jacobian: {t_ss:6.3f} s ({n_ok}/91 succeeded, {n_fev} fev)")
 

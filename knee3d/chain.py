@@ -75,23 +75,29 @@ def source(kernels, offsets) -> str:
 def assembly(kernels, offsets):
     """The compiled assembly (a numba dispatcher) of ``kernels`` [(module, function)] with their
     multiplier and equation offsets [(m, e)]: built on first use and kept for the process."""
-    global _DIGEST
     key = (tuple(kernels), tuple(offsets))
     fn = _BUILT.get(key)
-    if fn is not None:
-        return fn
+    if fn is None:
+        fn = _BUILT[key] = generated_module(source(kernels, offsets), "knee3d_chain_").assemble
+    return fn
+
+
+def generated_module(text: str, prefix: str):
+    """The module of source ``text``, written once to the cache folder (named ``prefix`` + a hash of
+    the text and of the package's source) and imported, so that numba can cache its functions."""
+    global _DIGEST
     if _DIGEST is None:
         _DIGEST = _source_digest()
-    text = source(kernels, offsets)
-    name = "knee3d_chain_" + hashlib.sha1((_DIGEST + text).encode()).hexdigest()[:20]
+    name = prefix + hashlib.sha1((_DIGEST + text).encode()).hexdigest()[:20]
+    if name in sys.modules:
+        return sys.modules[name]
     path = _cache_dir() / f"{name}.py"
     if not path.exists() or path.read_text() != text:
         tmp = path.with_suffix(f".{os.getpid()}.tmp")
         tmp.write_text(text)
-        os.replace(tmp, path)  # (atomic: processes building the same chain at once agree)
+        os.replace(tmp, path)  # (atomic: processes building the same module at once agree)
     spec = importlib.util.spec_from_file_location(name, path)
     module = importlib.util.module_from_spec(spec)
     sys.modules[name] = module
     spec.loader.exec_module(module)
-    fn = _BUILT[key] = module.assemble
-    return fn
+    return module

@@ -111,6 +111,11 @@ class BodyStack(NamedTuple):
     has_derivative: tuple  # (nb,) bool: jacobian_derivative computed (fixed bodies: True, it is 0)
 
 
+def body_columns_table() -> np.ndarray:
+    """(nb, 2) int64: the q columns [lo, hi) that move each body of BODIES (a copy)."""
+    return _BODY_COLUMN_TABLE.copy()
+
+
 def body_stack(state: KinematicState) -> BodyStack:
     """:class:`BodyStack` of ``state`` (new arrays: :meth:`KinematicState.stacked` keeps one per state)."""
     tib, pat = state.tibia, state.patella
@@ -162,6 +167,9 @@ class KneeKinematics:
 
     coordinate_names = COORDINATE_NAMES
     body_names = BODIES
+    # every moving body on a _clinical_joint from the femur: clinical_bodies_into computes the same
+    # poses and Jacobians in compiled code (a tree of other joints must not claim this)
+    clinical_tree = True
 
     def __init__(self, shank_mass_kg: float, shank_com_m, frames: dict | None = None, shank_inertia_kg_m2=None):
         model = pin.Model()
@@ -469,3 +477,51 @@ def lenhart_pose_to_q(knee_flex_rad: float, pf_flex_rad: float, *, knee_add_rad:
     q[9:12] = (pf_flex_rad, pf_rot_rad, pf_tilt_rad)
     return q
 
+
+
+@_jit
+def clinical_bodies_into(q, R, t, J, dJ, cols, derivatives):
+    """The poses and WORLD Jacobians of the bodies of a :class:`BodyStack` (rows 1..: each on a
+    clinical joint from the femur, row 0), computed in compiled code as Pinocchio computes them for
+    :func:`_clinical_joint` (translations x, y, z, then rotations -z, x, y): R = Rz(-a) Rx(b) Ry(c),
+    t = (q0, q1, q2); columns: [e_k; 0] for the translations, [t x w_k; w_k] for the rotation axes
+    w = -z, Rz(-a) x, Rz(-a) Rx(b) y; with ``derivatives`` dJ_k/dq_j = J_j x J_k (j < k). In place."""
+    nb = R.shape[0]
+    for b in range(nb):
+        c0, c1 = cols[b, 0], cols[b, 1]
+        J[b] = 0.0
+        if derivatives:
+            dJ[b] = 0.0
+        if c1 == c0:  # the fixed femur
+            for a in range(3):
+                t[b, a] = 0.0
+                for c in range(3):
+                    R[b, a, c] = 1.0 if a == c else 0.0
+            continue
+        ca, sa = np.cos(q[c0 + 3]), np.sin(q[c0 + 3])
+        cb, sb = np.cos(q[c0 + 4]), np.sin(q[c0 + 4])
+        cc, sc = np.cos(q[c0 + 5]), np.sin(q[c0 + 5])
+        # Rz(-a) = [[ca, sa, 0], [-sa, ca, 0], [0, 0, 1]]; Rx(b); Ry(c)
+        Rz = np.array([[ca, sa, 0.0], [-sa, ca, 0.0], [0.0, 0.0, 1.0]])
+        Rx = np.array([[1.0, 0.0, 0.0], [0.0, cb, -sb], [0.0, sb, cb]])
+        Ry = np.array([[cc, 0.0, sc], [0.0, 1.0, 0.0], [-sc, 0.0, cc]])
+        Rzx = Rz @ Rx
+        R[b] = Rzx @ Ry
+        for a in range(3):
+            t[b, a] = q[c0 + a]
+            J[b, a, c0 + a] = 1.0
+        axes = np.empty((3, 3))
+        axes[0, 0], axes[0, 1], axes[0, 2] = 0.0, 0.0, -1.0
+        for a in range(3):
+            axes[1, a] = Rz[a, 0]
+            axes[2, a] = Rzx[a, 1]
+        tb = t[b]
+        for i in range(3):
+            k = c0 + 3 + i
+            w0, w1, w2 = axes[i, 0], axes[i, 1], axes[i, 2]
+            J[b, 0, k] = tb[1] * w2 - tb[2] * w1
+            J[b, 1, k] = tb[2] * w0 - tb[0] * w2
+            J[b, 2, k] = tb[0] * w1 - tb[1] * w0
+            J[b, 3, k], J[b, 4, k], J[b, 5, k] = w0, w1, w2
+        if derivatives:
+            dJ[b] = _jacobian_derivative_kernel(J[b], c0)

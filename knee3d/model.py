@@ -36,7 +36,7 @@ import numpy as np
 
 from . import chain
 from .errors import Knee3dError
-from .kinematics import KinematicState, KneeKinematics
+from .kinematics import BodyStack, KinematicState, KneeKinematics, body_columns_table
 
 
 class AccumulatorArrays(NamedTuple):
@@ -182,6 +182,11 @@ class KneeModel:
                             self._equation_offset[el.name], len(el.multipliers)) for el in self.elements)
         self._patella_derivatives = any(getattr(el, "uses_patella", True) for el in self.elements)
         self._compiled = None
+
+    @property
+    def patella_derivatives(self) -> bool:
+        """Whether an element reads the patella's Jacobian derivative (the kinematics then compute it)."""
+        return self._patella_derivatives
 
     @property
     def compiled(self):
@@ -356,6 +361,15 @@ class KneeData:
             args.append(el.kernel_inputs(inputs))
         self._args = (key, tuple(args))
         return self._args[1]
+
+    def compiled_bodies(self):
+        """The BodyStack buffers that compiled kinematics write (kinematics.clinical_bodies_into)."""
+        b = self.__dict__.get("_bodies")
+        if b is None:
+            nq, nb = self.model.nq, len(self.model.kinematics.body_names)
+            b = self._bodies = BodyStack(np.zeros((nb, 3, 3)), np.zeros((nb, 3)), np.zeros((nb, 6, nq)),
+                                         np.zeros((nb, 6, nq, nq)), body_columns_table(), (True,) * nb)
+        return b
 
     def compiled_accumulator(self):
         """(Accumulator, its AccumulatorArrays) reused by every compiled assembly of this data."""

@@ -27,6 +27,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
+from . import chain
 from .errors import ContactError, Knee3dError
 from .model import KneeData, KneeModel
 
@@ -89,11 +90,12 @@ class Evaluation:
     """The problem at one z: residual, Jacobian (or None), q, multipliers and the elements'
     evaluations (``acc.evaluations``)."""
 
-    __slots__ = ("z", "q", "multipliers", "kin", "acc", "r", "J", "compiled")
+    __slots__ = ("z", "q", "multipliers", "kin", "acc", "r", "J", "compiled", "has_buffers")
 
-    def __init__(self, z, q, multipliers, kin, acc, r, J, compiled: bool = False):
+    def __init__(self, z, q, multipliers, kin, acc, r, J, compiled: bool = False, has_buffers: bool = True):
         self.z, self.q, self.multipliers, self.kin, self.acc, self.r, self.J = z, q, multipliers, kin, acc, r, J
         self.compiled = compiled  # True: residual and Jacobian only (no element evaluations)
+        self.has_buffers = has_buffers  # (compiled: the kernels' output buffers hold this point's outputs)
 
     @property
     def evaluations(self) -> dict:
@@ -162,6 +164,11 @@ class Problem:
     def with_outputs(self, data: KneeData, ev: Evaluation) -> Evaluation:
         """``ev`` with its elements' evaluations (an evaluation of :meth:`solver_evaluate` may lack them)."""
         return self.evaluate(data, ev.z) if ev.compiled else ev
+
+    def compiled_newton(self, data: KneeData, z0, options: SolverOptions):
+        """Newton's steps from ``z0`` in compiled code, or None where the problem has none (see
+        :meth:`EquilibriumProblem.compiled_newton`)."""
+        return None
 
     def converged(self, r, options: SolverOptions) -> bool:
         return all(np.abs(r[b.slice]).max() <= b.tolerance for b in self.equation_blocks)
@@ -420,6 +427,45 @@ class EquilibriumProblem(Problem):
     def solver_evaluate(self, data: KneeData, z) -> Evaluation:
         return self.evaluate(data, z, True, outputs=False)
 
+    def compiled_newton(self, data: KneeData, z0, options: SolverOptions):
+        """:func:`newton`'s Newton steps from ``z0`` in one compiled call (the model's generated
+        Newton: its compiled assembly, kinematics and the same step limits, Armijo test and
+        convergence test), or None where the model has no compiled assembly. Returns (code, z, r, J,
+        accepted, norms, alphas): code 1 converged, 2 out of iterations, 3 handed back at the
+        accepted point z (the next step needs what only :func:`newton` does), -1 the first
+        evaluation needs the elements' methods; ``accepted`` steps with their norms and step lengths."""
+        solve = _compiled_newton(self.model)
+        if solve is None:
+            return None
+        c = self.__dict__.get("_compiled_arrays")
+        if c is None or c[0] is not options:
+            tol = np.empty(self.n_equations)
+            for b in self.equation_blocks:
+                tol[b.slice] = (options.force_tol_N if b.kind == "force" else options.moment_tol_Nm
+                                if b.kind == "moment" else b.tolerance)
+            c = self._compiled_arrays = (options, tol)
+        tol = c[1]
+        n, m = self.n_unknowns, self.n_equations
+        z_out, r_out, J_out = np.empty(n), np.empty(m), np.empty((m, n))
+        norms, alphas = np.empty(options.max_iterations + 1), np.empty(options.max_iterations + 1)
+        _, acc = data.compiled_accumulator()
+        code, accepted = solve(np.asarray(z0, float), self.q_template, self.free, self.lambda_template,
+                               self.multiplier_index, self.balanced, self.equation_index, tol, self._merit_scale,
+                               self._translation, self._rotation, options.max_translation_step_m,
+                               options.max_rotation_step_rad, options.armijo, options.min_step,
+                               options.max_iterations, data.compiled_bodies(), acc, norms, alphas, z_out, r_out, J_out,
+                               *data.kernel_arguments(self.inputs, self.model))
+        if code < 0:
+            return (code,)
+        return code, z_out, r_out, J_out, accepted, norms, alphas
+
+    def compiled_evaluation(self, data: KneeData, z, r, J, at_last: bool) -> Evaluation:
+        """The compiled evaluation at ``z`` (its residual and Jacobian given) that :meth:`compiled_newton`
+        ended at; ``at_last``: the kernels' buffers hold its outputs (the last point evaluated)."""
+        q, lam = self.q(z), self.multipliers(z)
+        kin = self.model.kinematics.compute(q, True, self.model.patella_derivatives, data=data.pin)
+        return Evaluation(z, q, lam, kin, None, r, J, True, at_last)
+
     def with_outputs(self, data: KneeData, ev: Evaluation) -> Evaluation:
         """``ev`` with the elements' evaluations: from the kernels' outputs when ``ev`` is the data's
         last compiled evaluation (nothing is evaluated again), else by evaluating at ``ev.z``."""
@@ -432,14 +478,14 @@ class EquilibriumProblem(Problem):
 
     def converged(self, r, options: SolverOptions) -> bool:
         """Every equation block within its tolerance (forces, moments: the options'; constraints: theirs)."""
-        for s in self._force_rows:
-            if np.abs(r[s]).max() > options.force_tol_N:
+        for s in self._force_rows:  # (written so that a NaN residual is not converged)
+            if not np.abs(r[s]).max() <= options.force_tol_N:
                 return False
         for s in self._moment_rows:
-            if np.abs(r[s]).max() > options.moment_tol_Nm:
+            if not np.abs(r[s]).max() <= options.moment_tol_Nm:
                 return False
         for s, tol in self._constraint_rows:
-            if np.abs(r[s]).max() > tol:
+            if not np.abs(r[s]).max() <= tol:
                 return False
         return True
 
@@ -540,12 +586,26 @@ def newton(problem: Problem, data: KneeData, z0, options: SolverOptions = Solver
     lam = 0.0
     cond = np.inf
     recoverable = problem.recoverable
-    try:
-        ev = last = problem.solver_evaluate(data, z)
-    except recoverable as exc:
-        return Solution(problem, Status.EVALUATION_FAILED, str(exc), z, np.full(problem.n_equations, np.inf), (), cond)
-    r, Jr = ev.r, ev.J
-    for it in range(opts.max_iterations + 1):
+    start = 0
+    # the Newton steps in one compiled call where the problem has one: it hands back (at the same
+    # iteration, with the same accepted point) what only this loop does: LM steps, evaluations that
+    # need the elements' methods (restarts, errors), a singular Newton system
+    fast = problem.compiled_newton(data, z, opts)
+    if fast is not None and fast[0] >= 0:
+        code, z, r, Jr, accepted, norms, alphas = fast
+        log = [IterationRecord(i + 1, float(norms[i]), float(alphas[i]), "newton") for i in range(accepted)]
+        ev = last = problem.compiled_evaluation(data, z, r, Jr, at_last=code != 3)
+        start = accepted
+    else:
+        try:
+            ev = last = problem.solver_evaluate(data, z)
+        except recoverable as exc:
+            return Solution(problem, Status.EVALUATION_FAILED, str(exc), z, np.full(problem.n_equations, np.inf), (),
+                            cond)
+        r, Jr = ev.r, ev.J
+    if start and not ev.has_buffers:
+        last = None  # (the kernels' buffers hold a later trial point's outputs)
+    for it in range(start, opts.max_iterations + 1):
         rs = scale * r
         merit = 0.5 * rs @ rs
         if problem.converged(r, opts):
@@ -835,3 +895,145 @@ def continuation(solve: Callable, history: list, target: float, rules: Continuat
                 break
             step *= 0.5
     return path(result, False, t_failed)
+
+
+# ----------------------------------------------------------------------------------------------
+# Newton compiled together with the model's compiled assembly
+
+_NEWTON_SOURCE = '''"""Generated by knee3d.problems: Newton (the Newton steps of :func:`knee3d.problems.newton`) on
+the compiled assembly of one list of element kernels."""
+import numba
+import numpy as np
+
+from knee3d.kinematics import clinical_bodies_into
+from {chain} import assemble
+
+_jit = numba.njit(cache=True, error_model="numpy", nogil=True)
+
+
+@_jit
+def evaluate(z, q0, free, lam0, mi, rows, eqs, bodies, acc, r, Jr, {args}):
+    nf, nm, nb, ne = free.shape[0], mi.shape[0], rows.shape[0], eqs.shape[0]
+    q = q0.copy()
+    for i in range(nf):
+        q[free[i]] = z[i]
+    lam = lam0.copy()
+    for i in range(nm):
+        lam[mi[i]] = z[nf + i]
+    clinical_bodies_into(q, bodies.rotation, bodies.translation, bodies.jacobian, bodies.jacobian_derivative,
+                         bodies.columns, True)
+    status = assemble(q, bodies, lam, acc, True, {args})
+    if status != 0:
+        return status
+    for i in range(nb):
+        r[i] = acc.tau[rows[i]]
+        for j in range(nf):
+            Jr[i, j] = acc.dtau_dq[rows[i], free[j]]
+        for j in range(nm):
+            Jr[i, nf + j] = acc.unit_force[rows[i], mi[j]]
+    for i in range(ne):
+        r[nb + i] = acc.constraint[eqs[i]]
+        for j in range(nf):
+            Jr[nb + i, j] = acc.dconstraint_dq[eqs[i], free[j]]
+        for j in range(nm):
+            Jr[nb + i, nf + j] = acc.dconstraint_dmultiplier[eqs[i], mi[j]]
+    return 0
+
+
+@_jit
+def solve(z0, q0, free, lam0, mi, rows, eqs, tol, scale, trans, rot, max_t, max_r, armijo, min_step, max_iter,
+          bodies, acc, norms, alphas, z_out, r_out, J_out, {args}):
+    n, m = z0.shape[0], tol.shape[0]
+    z = z0.copy()
+    r, Jr = np.empty(m), np.empty((m, n))
+    rt, Jt = np.empty(m), np.empty((m, n))
+    zt = np.empty(n)
+    if evaluate(z, q0, free, lam0, mi, rows, eqs, bodies, acc, r, Jr, {args}) != 0:
+        return -1, 0
+    accepted = 0
+    code = 2
+    for it in range(max_iter + 1):
+        merit = 0.0
+        for i in range(m):
+            merit += (scale[i] * r[i]) ** 2
+        merit *= 0.5
+        conv = True
+        for i in range(m):
+            if not (abs(r[i]) <= tol[i]):
+                conv = False
+                break
+        if conv:
+            code = 1
+            break
+        if it == max_iter:
+            break
+        dz = np.linalg.solve(Jr, -r)
+        worst = 0.0
+        for i in range(n):
+            if not np.isfinite(dz[i]):
+                code = 3
+                break
+        if code == 3:
+            break
+        for i in trans:
+            worst = max(worst, abs(dz[i]) / max_t)
+        for i in rot:
+            worst = max(worst, abs(dz[i]) / max_r)
+        if worst > 1.0:
+            dz /= worst
+        slope = 0.0
+        for i in range(m):
+            s = 0.0
+            for j in range(n):
+                s += Jr[i, j] * dz[j]
+            slope += scale[i] * r[i] * scale[i] * s
+        if slope >= 0:
+            code = 3
+            break
+        alpha = 1.0
+        ok = False
+        failed = False
+        mt = 0.0
+        while alpha >= min_step:
+            for i in range(n):
+                zt[i] = z[i] + alpha * dz[i]
+            if evaluate(zt, q0, free, lam0, mi, rows, eqs, bodies, acc, rt, Jt, {args}) != 0:
+                failed = True
+                break
+            mt = 0.0
+            for i in range(m):
+                mt += (scale[i] * rt[i]) ** 2
+            mt *= 0.5
+            if mt <= merit + armijo * alpha * slope:
+                ok = True
+                break
+            alpha *= 0.5
+        if not ok or failed:
+            code = 3
+            break
+        z[:] = zt
+        r[:] = rt
+        Jr[:] = Jt
+        norms[accepted] = np.sqrt(2.0 * mt)
+        alphas[accepted] = alpha
+        accepted += 1
+    z_out[:] = z
+    r_out[:] = r
+    J_out[:] = Jr
+    return code, accepted
+'''
+
+_NEWTONS: dict = {}
+
+
+def _compiled_newton(model: KneeModel):
+    """The generated Newton of ``model``'s compiled assembly (built once per element list), or None."""
+    if model.compiled is None or not getattr(model.kinematics, "clinical_tree", False):
+        return None
+    key = model.compiled
+    fn = _NEWTONS.get(key)
+    if fn is None:
+        args = ", ".join(f"p{i}, x{i}" for i in range(len(model.elements)))
+        text = _NEWTON_SOURCE.format(chain=model.compiled.py_func.__module__, args=args)
+        fn = _NEWTONS[key] = chain.generated_module(text, "knee3d_newton_").solve
+    return fn

@@ -212,26 +212,111 @@ def test_passive_outputs_from_the_kernels_equal_the_elements_outputs():
 
 
 def test_newton_takes_the_outputs_of_its_last_evaluation(iknee, solved, monkeypatch):
-    """After convergence the outputs come from the kernels' buffers: no evaluation after the last
-    Newton point (the elements' methods are not called at all in a warm solve)."""
+    """A warm solve is one compiled Newton call; the outputs come from the kernels' buffers of its last
+    evaluation: nothing is evaluated after convergence (neither the elements' methods nor the compiled
+    assembly are called at all)."""
     from knee3d.model import KneeModel
     data = iknee.create_data()
     task = IsometricTask("extension")
     solve_isometric(iknee, task, solved.flexion_rad, solved.z, data=data)
-    calls = {"elements": 0, "compiled": 0}
-    real_c = KneeModel.assemble_compiled
+    calls = {"newton": 0}
+    real = EquilibriumProblem.compiled_newton
 
     def counting(self, *a, **k):
-        calls["compiled"] += 1
-        return real_c(self, *a, **k)
+        calls["newton"] += 1
+        return real(self, *a, **k)
 
-    def elements(self, *a, **k):
-        calls["elements"] += 1
-        raise AssertionError("the elements' methods were called")
+    def forbidden(self, *a, **k):
+        raise AssertionError("evaluated outside the compiled Newton")
 
-    monkeypatch.setattr(KneeModel, "assemble_compiled", counting)
-    monkeypatch.setattr(KneeModel, "assemble", elements)
+    monkeypatch.setattr(EquilibriumProblem, "compiled_newton", counting)
+    monkeypatch.setattr(KneeModel, "assemble_compiled", forbidden)
+    monkeypatch.setattr(KneeModel, "assemble", forbidden)
     z0 = solved.z + np.r_[np.full(5, 1e-4), np.zeros(10)]
     res = solve_isometric(iknee, task, solved.flexion_rad, z0, data=data, activation=solved.state.activation)
-    assert res.converged and res.state is not None
-    assert calls["elements"] == 0 and calls["compiled"] == res.iterations + 1
+    assert res.converged and res.state is not None and res.iterations >= 2
+    assert calls["newton"] == 1
+    ref = iknee.problem(solved.flexion_rad, solved.state.activation)
+    monkeypatch.undo()
+    ev = ref.evaluate(data, res.z, compiled=False)  # (the warm starts are those of the solution)
+    _same_columns(iknee.model.columns(res.state.evaluations), iknee.model.columns(ev.evaluations), rtol=1e-9)
+
+
+# ----------------------------------------------------------------------------------------------
+# Newton compiled together with the assembly
+
+def test_compiled_kinematics_equal_pinocchio():
+    from knee3d.kinematics import BODIES, body_columns_table, clinical_bodies_into
+    kin = PassiveKnee(load_parameters()).kinematics
+    rng = np.random.default_rng(3)
+    for _ in range(5):
+        q = rng.normal(size=12) * np.r_[0.02, 0.02, 0.02, 1.0, 0.3, 0.5, 0.02, 0.05, 0.02, 1.0, 0.3, 0.3]
+        st = kin.compute(q, True, True).stacked()
+        nb = len(BODIES)
+        R, t, J, dJ = np.empty((nb, 3, 3)), np.empty((nb, 3)), np.empty((nb, 6, 12)), np.empty((nb, 6, 12, 12))
+        clinical_bodies_into(q, R, t, J, dJ, body_columns_table(), True)
+        for a, b in ((R, st.rotation), (t, st.translation), (J, st.jacobian), (dJ, st.jacobian_derivative)):
+            assert np.abs(a - b).max() <= 1e-14
+
+
+def _without_compiled_newton(monkeypatch):
+    monkeypatch.setattr(EquilibriumProblem, "compiled_newton", lambda self, data, z, options: None)
+
+
+@pytest.mark.parametrize("offset", [1e-4, 1e-3])
+def test_compiled_newton_takes_the_steps_of_newton(iknee, solved, monkeypatch, offset):
+    """The same iterations, step lengths and solution as :func:`newton`'s own loop on the compiled
+    assembly, from a near and from a far start (same warm starts)."""
+    p = iknee.problem(solved.flexion_rad, solved.state.activation)
+    z0 = solved.z + np.r_[np.full(5, offset), np.zeros(6), np.zeros(4)]
+    d1, d2 = _warm_pair(iknee, p, solved.z)
+    a = newton(p, d1, z0)
+    _without_compiled_newton(monkeypatch)
+    b = newton(p, d2, z0)
+    assert a.status == b.status == "converged"
+    assert [(x.iteration, x.step_length, x.step_kind) for x in a.log] == \
+        [(x.iteration, x.step_length, x.step_kind) for x in b.log]
+    assert np.allclose([x.residual_norm for x in a.log], [x.residual_norm for x in b.log], rtol=1e-6, atol=1e-9)
+    assert np.abs(a.z - b.z).max() <= 1e-9 * np.abs(b.z).max()
+    assert a.condition == pytest.approx(b.condition, rel=1e-6)
+    _same_columns(a.outputs(), b.outputs(), rtol=1e-8)
+
+
+def test_compiled_newton_hands_a_cold_start_to_newton(iknee, solved, monkeypatch):
+    """From new data the first compiled evaluation cannot finish (no wrap warm starts): Newton then
+    runs on its own from the start, exactly as without a compiled Newton."""
+    p = iknee.problem(solved.flexion_rad, solved.state.activation)
+    assert p.compiled_newton(iknee.create_data(), solved.z, SolverOptions()) == (-1,)
+    a = newton(p, iknee.create_data(), solved.z)
+    _without_compiled_newton(monkeypatch)
+    b = newton(p, iknee.create_data(), solved.z)
+    assert a.converged and b.converged and a.iterations == b.iterations
+    assert np.array_equal(a.z, b.z)
+
+
+def test_compiled_newton_out_of_iterations_is_newton_out_of_iterations(iknee, solved, monkeypatch):
+    p = iknee.problem(solved.flexion_rad, solved.state.activation)
+    z0 = solved.z + np.r_[np.full(5, 2e-3), np.zeros(10)]
+    d1, d2 = _warm_pair(iknee, p, solved.z)
+    opts = SolverOptions(max_iterations=1)
+    a = newton(p, d1, z0, opts)
+    _without_compiled_newton(monkeypatch)
+    b = newton(p, d2, z0, opts)
+    assert a.status == b.status == "max_iterations" and a.iterations == b.iterations == 1
+    assert np.abs(a.z - b.z).max() <= 1e-9 * np.abs(b.z).max()
+
+
+def test_compiled_newton_on_the_passive_knee(monkeypatch):
+    knee = PassiveKnee(load_parameters())
+    load = TibialLoad(anterior_force_N=50.0, compression_N=20.0)
+    p = knee.problem(np.radians(30.0), load, SEATED_GRAVITY)
+    x0 = knee.seated_guess(np.radians(30.0))
+    d1 = knee.model.create_data()
+    p.evaluate(d1, x0, compiled=False)
+    d2 = knee.model.create_data()
+    d2.restore(d1.snapshot())
+    a = newton(p, d1, x0)
+    _without_compiled_newton(monkeypatch)
+    b = newton(p, d2, x0)
+    assert a.converged and b.converged and a.iterations == b.iterations
+    assert np.abs(a.z - b.z).max() <= 1e-12
