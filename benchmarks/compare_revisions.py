@@ -7,7 +7,8 @@
 The baseline is checked out into a temporary git worktree (its numba kernels compile there once, a
 minute or two). One timing script runs in both trees, alternately, each in a fresh process with BLAS
 on one thread. The table gives the best of each tree's rounds:
-* the isometric residual + exact Jacobian at 45 deg (maximum extension);
+* the isometric residual + exact Jacobian at 45 deg (maximum extension), with every element's
+  outputs, and as Newton iterates on it (without them, where the tree has that choice);
 * a warm-started isometric equilibrium at 45 deg from the 44 deg solution, the inner solvers' warm
   starts restored to their state there before every solve (so that both trees start alike);
 * 91-angle isometric sweeps (0-90 deg) of both tasks;
@@ -51,6 +52,14 @@ act, phi = r45.state.activation, r45.flexion_rad
 kw = {"data": knee.create_data()} if new else {}
 knee.evaluate(r45.z, phi, act, **kw)
 out = {"evaluate_ms": 1e3 * med(lambda: knee.evaluate(r45.z, phi, act, **kw), 400)}
+# the evaluation the solver iterates on: without the elements' outputs where a tree has that choice
+prob = knee.problem(phi, act) if new else None
+try:
+    prob.evaluate(kw["data"], r45.z, outputs=False)
+    solver_eval = lambda: prob.evaluate(kw["data"], r45.z, outputs=False)
+except (TypeError, AttributeError):
+    solver_eval = lambda: knee.evaluate(r45.z, phi, act, **kw)
+out["solver_evaluate_ms"] = 1e3 * med(solver_eval, 400)
 # the warm solve starts every time from the inner solvers' state at the 44 deg solution (a snapshot
 # restored before each solve, outside the timing): what a sweep's next angle starts from
 knee.evaluate(r44.z, r44.flexion_rad, r44.state.activation, **kw)
@@ -84,6 +93,7 @@ print("RESULT " + json.dumps(out))
 """
 
 ROWS = (("evaluate_ms", "isometric residual + exact Jacobian (ms)"),
+        ("solver_evaluate_ms", "  the same as Newton evaluates it (ms)"),
         ("warm_solve_ms", "warm isometric equilibrium, 45 deg (ms)"),
         ("sweep_extension_s", "91-angle extension sweep (s)"),
         ("sweep_flexion_s", "91-angle flexion sweep (s)"),

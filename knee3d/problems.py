@@ -387,17 +387,22 @@ class EquilibriumProblem(Problem):
 
     # -- evaluation -----------------------------------------------------------------------------
     def evaluate(self, data: KneeData, z, derivatives: bool = True, outputs: bool = True,
-                 compiled: bool = True) -> Evaluation:
-        """Residual and (with ``derivatives``) its exact Jacobian at ``z``, from the model's compiled
-        assembly where it has one (``KneeModel.assemble_compiled``: the same sums in one call; with
-        ``outputs`` the elements' evaluations from their kernels' outputs, without them none:
-        ``Evaluation.compiled``); ``compiled=False``, or where a kernel cannot finish, from the
-        elements' methods (which restart their inner solvers or raise)."""
+                 compiled: bool | None = None) -> Evaluation:
+        """Residual and (with ``derivatives``) its exact Jacobian at ``z``: by the model's compiled
+        assembly (``KneeModel.assemble_compiled``: the same sums in one call; with ``outputs`` the
+        elements' evaluations built from their kernels' outputs, without them none:
+        ``Evaluation.compiled``) or by the elements' methods. ``compiled``: None chooses the faster,
+        the compiled assembly without outputs and the elements' methods with them (building the
+        outputs from the kernels' buffers costs more than the methods' own evaluation); True or False
+        forces one. Where a kernel cannot finish, the elements' methods evaluate (they restart their
+        inner solvers or raise)."""
         z = np.asarray(z, float)
         q = self.q(z)
         lam = self.multipliers(z)
         acc = None
         model = self.model
+        if compiled is None:
+            compiled = not outputs
         if compiled and (model.compiled_outputs if outputs else model.compiled is not None):
             kin, acc, status = model.assemble_compiled(data, q, lam, self.inputs, derivatives, outputs)
             if status:

@@ -179,7 +179,7 @@ def test_outputs_from_the_kernels_equal_the_elements_outputs(iknee, solved, deri
     values) and the named isometric state the elements' methods give, at the same warm starts."""
     p = iknee.problem(solved.flexion_rad, solved.state.activation)
     d1, d2 = _warm_pair(iknee, p, solved.z)
-    ev_c = p.evaluate(d1, solved.z, derivatives)
+    ev_c = p.evaluate(d1, solved.z, derivatives, compiled=True)
     ev_p = p.evaluate(d2, solved.z, derivatives, compiled=False)
     assert not ev_c.compiled and iknee.model.compiled_outputs
     _same_columns(iknee.model.columns(ev_c.evaluations), iknee.model.columns(ev_p.evaluations))
@@ -203,7 +203,7 @@ def test_passive_outputs_from_the_kernels_equal_the_elements_outputs():
     p.evaluate(d1, x, compiled=False)
     d2 = m.create_data()
     d2.restore(d1.snapshot())
-    ev_c, ev_p = p.evaluate(d1, x), p.evaluate(d2, x, compiled=False)
+    ev_c, ev_p = p.evaluate(d1, x, compiled=True), p.evaluate(d2, x, compiled=False)
     _same_columns(m.columns(ev_c.evaluations), m.columns(ev_p.evaluations))
     for name in ("gravity", "rig_load"):
         a, b = ev_c.evaluations[name], ev_p.evaluations[name]
