@@ -515,8 +515,9 @@ def _chart_matrix(k, dims):
 
 # Near the straight/wrapped transition the vertex problem is nearly singular and Newton stalls at
 # round-off; a stalled point with |dF/dth| below this (m per rad: the length error is ~g^2/H, far
-# below 1e-12 m) and a Hessian positive semi-definite up to round-off (:func:`_psd_structured`) is accepted by
-# the restart (:func:`_ellipsoid_restart`).
+# below 1e-12 m) and a Hessian positive semi-definite up to round-off (:func:`_psd_structured`) is
+# accepted (:func:`_ell_stalled_ok`: by the restart, :func:`_ellipsoid_restart`, and by the warm
+# path's last start, :func:`_ell_warm_batch`).
 _G_ACCEPT_STALLED = 1e-6
 
 
@@ -566,6 +567,27 @@ def _psd_structured(Hd, Ho, cr, v, rtol):
         return False
     lo, hi = _structured_extreme_eigenvalues(Hd, Ho, cr, v, True)
     return lo > -rtol * max(abs(lo), abs(hi))
+
+
+@_jit
+def _ell_stalled_ok(g, Hd, Ho, cr, v):
+    """The stalled-point rule of the ellipsoid wraps (one rule, applied by the restart,
+    :func:`_ellipsoid_restart`, and by the warm path's last start, :func:`_ell_warm_batch`, to the
+    same candidate points): a point where Newton did not converge is accepted if max |dF/dth| <
+    ``_G_ACCEPT_STALLED`` and its vertex Hessian (g and H of that point, or H of Newton's last
+    iterate) is positive semi-definite up to round-off (:func:`_psd_structured`, ``_PSD_RTOL``)."""
+    gmax = 0.0
+    for i in range(g.shape[0]):
+        gmax = max(gmax, abs(g[i]))
+    return gmax < _G_ACCEPT_STALLED and _psd_structured(Hd, Ho, cr, v, _PSD_RTOL)
+
+
+def _stalled(m) -> bool:
+    """:func:`_ell_stalled_ok` on a model dict of one problem (the same expression, in Python so
+    that the restart's positive semi-definiteness test can be swapped for the dense reference in
+    tests: ``tests/test_wrap_restart.py``)."""
+    return bool(np.max(np.abs(m["g"])) < _G_ACCEPT_STALLED
+                and _psd_structured(m["Hd"][0], m["Ho"][0], m["cr"][0], m["v"][0], _PSD_RTOL))
 
 
 _MODEL_KEYS = ("F", "y", "Jy", "e1", "e2", "l1", "l2", "g", "Hd", "Ho", "cr", "v")
@@ -875,12 +897,15 @@ def _ell_warm_batch(u, dims, code, N, wth, wp, wS, wk, state, lw, gw, hw, vertic
     a vertex coordinate would move 0.3 rad or more), Newton (:func:`_ell_newton_one`: 12 iterations,
     step 2e-8, |g| 1e-8), and the quadrant check; if Newton fails or the path lands on the wrong
     side, the same again from the unpredicted previous solution th_prev (when the predictor moved
-    it); if that fails too and the wrap has a quadrant, the damped solver
-    (:func:`_ell_damped_kernel`) from th_prev, finished by Newton (30 iterations), on the same
-    terms. The derivatives come from the last Newton factor. A point where Newton stalls at
-    round-off near the straight/wrapped transition (H not positive definite) is not accepted here:
-    it goes to the restart (:func:`_ellipsoid_restart`), whose acceptance rule and dense
-    derivatives handle the nearly singular case.
+    it); if that fails too and the wrap has a quadrant, the restart's first start with the
+    restart's acceptance rule: the damped solver (:func:`_ell_damped_kernel`) from th_prev,
+    finished by Newton (30 iterations); on the quadrant's side, accepted if Newton converged, or if
+    Newton's point, else the damped solver's, is a stalled point (:func:`_ell_stalled_ok`: near the
+    straight/wrapped transition H is singular to round-off and Newton cannot go on). So a solution
+    the restart accepted is accepted again from its own warm start at the same or a nearby pose
+    (instead of the restart running at every evaluation there). The derivatives come from the last
+    Newton factor (a stalled point: from its own band factor, else a dense solve,
+    :func:`_ell_dense_derivatives_into`, as in :func:`_ellipsoid_fallback`).
 
     u (nw,2,3): end points in the wrap frames; dims (nw,3); code (nw,): :func:`_side_code`; the warm
     starts wth (nw,N+1,2), wp (nw,6), wS (nw,n,6), wk (nw,) (chart axis; -1: none) are read only.
@@ -896,6 +921,7 @@ def _ell_warm_batch(u, dims, code, N, wth, wp, wS, wk, state, lw, gw, hw, vertic
     FY = np.empty((N1, 3))
     gS = np.empty((N1, 3))
     g = np.empty(n)
+    gf = np.empty(n)
     e1 = np.empty(3)
     e2 = np.empty(3)
     pen_m = np.zeros(2)
@@ -961,13 +987,19 @@ def _ell_warm_batch(u, dims, code, N, wth, wp, wS, wk, state, lw, gw, hw, vertic
             if ok and _side_ok(y, code[j]):
                 solved = True
                 break
+        dense = False
         if not solved and code[j] != 0.0:
-            # the damped solver from the previous solution, finished by Newton, as the restart's
-            # first start; accepted on the same terms as a warm Newton point (converged, H positive
-            # definite, the quadrant's side), else the restart tries every start. Only with a
-            # quadrant: an unconstrained disc-like ellipsoid has a local geodesic over each face, and
-            # which one the damped solver slides to would depend on the history (the restart
-            # returns the shortest over all its starts)
+            # the restart's first start, with the restart's acceptance rule: the damped solver from
+            # the previous solution finished by Newton (30 iterations, the model at its final
+            # vertices as the restart has it); on the quadrant's side, accepted if Newton converged,
+            # else if Newton's point, else the damped solver's, is a stalled point
+            # (_ell_stalled_ok). So a point the restart accepted (e.g. stalled at round-off near the
+            # straight/wrapped transition, where H is singular to round-off and Newton cannot take a
+            # step) is accepted from its own warm start at the next evaluation instead of being
+            # restarted at every one. Else the restart tries every start. Only with a quadrant: an
+            # unconstrained disc-like ellipsoid has a local geodesic over each face, and which one the
+            # damped solver slides to would depend on the history (the restart returns the shortest
+            # over all its starts)
             for i in range(N1):
                 for c in range(2):
                     xd[i, c] = wth[j, i, c]
@@ -975,13 +1007,31 @@ def _ell_warm_batch(u, dims, code, N, wth, wp, wS, wk, state, lw, gw, hw, vertic
             for i in range(N1):
                 for c in range(2):
                     th[i, c] = xr[i, c]
-            ok, F, l1, l2, cr, den = _ell_newton_one(th, u[j, 0], u[j, 1], D, W, N, 30, 2e-8, 1e-8, False,
-                                                     y, Jy, Y2, FY, gS, g, g, e1, e2, pen_m, pen_dm, Hd, Ho,
+            ok, F, l1, l2, cr, den = _ell_newton_one(th, u[j, 0], u[j, 1], D, W, N, 30, 2e-8, 1e-8, True,
+                                                     y, Jy, Y2, FY, gS, g, gf, e1, e2, pen_m, pen_dm, Hd, Ho,
                                                      v, Lb, z2, step, VG)
-            solved = ok and _side_ok(y, code[j])
+            if _side_ok(y, code[j]):
+                solved = ok
+                if not ok:
+                    solved = _ell_stalled_ok(gf, Hd, Ho, cr, v)  # Newton's point (its last iterate's H)
+                    if not solved:  # the damped solver's point: its model and H
+                        F, l1, l2, G, _ = _ell_model_into(xr, u[j, 0], u[j, 1], D, W, N, y, Jy, Y2, FY, gS, gf, e1,
+                                                          e2, pen_m, pen_dm)
+                        cr = _ell_hessian_into(N, G, l1, l2, W, y, Jy, Y2, FY, gS, e1, e2, pen_m, pen_dm, Hd, Ho, v)
+                        solved = _ell_stalled_ok(gf, Hd, Ho, cr, v)
+                        if solved:
+                            for i in range(N1):
+                                for c in range(2):
+                                    th[i, c] = xr[i, c]
+                    if solved:  # derivatives as the restart's (_ellipsoid_fallback): band factor, else dense
+                        t_ok, den = _hessian_factor(Hd, Ho, cr, v, Lb, z2)
+                        dense = not t_ok or den == 0.0
         if solved:
             lw[j] = F
-            _ell_derivatives_into(e1, e2, l1, l2, Jy, Lb, cr, v, z2, den, gw[j], hw[j], S_new[j], X, F4, s6)
+            if dense:
+                _ell_dense_derivatives_into(Hd, Ho, cr, v, e1, e2, l1, l2, Jy, gw[j], hw[j], S_new[j])
+            else:
+                _ell_derivatives_into(e1, e2, l1, l2, Jy, Lb, cr, v, z2, den, gw[j], hw[j], S_new[j], X, F4, s6)
         else:
             state[j] = WRAP_ELLIPSOID_RESTART
             nfail += 1
@@ -1050,10 +1100,13 @@ def _ellipsoid_restart(p1, p2, dims, N, raw, k_raw, side=(-1, 1.0)):
     """One problem without a usable warm start: from ``raw`` (the previous vertices, chart axis
     ``k_raw``; None: none) and from the cold (great-circle) start the short way round; with a
     quadrant ``side``, also from the cold start round the other way (a disc-like ellipsoid has a local
-    geodesic over each face). Each start: the damped solver, then Newton. Of the points that converge
-    (or stall at round-off near the straight/wrapped transition) on the allowed side, the shortest is
-    returned, so the answer does not depend on which start was tried first. Returns (k, th, model at
-    th incl. the structured Hessian). Raises WrapError."""
+    geodesic over each face). Each start: the damped solver, then Newton (30 iterations). A start's
+    point is accepted on the allowed side if Newton converged, else if Newton's point, else the
+    damped solver's, is a stalled point (:func:`_ell_stalled_ok`: the rule the warm path applies to
+    this same first start, :func:`_ell_warm_batch`, so that what is accepted here is accepted from
+    it at the next evaluation). Of the accepted points the shortest is returned, so the answer does
+    not depend on which start was tried first. Returns (k, th, model at th incl. the structured
+    Hessian). Raises WrapError."""
     P1, P2, dims1 = p1[None], p2[None], dims[None]
     W = np.concatenate([1.0 / dims1 ** 2, [[_side_code(side)]]], axis=1)  # (1, 4): dims^-2, quadrant code
     starts = ([("warm", raw)] if raw is not None else []) + [("cold", False)]
@@ -1072,16 +1125,14 @@ def _ellipsoid_restart(p1, p2, dims, N, raw, k_raw, side=(-1, 1.0)):
         if not _on_side(mi["y"][0], side):
             wrong_side = True
             continue
-        if oki[0] or (np.max(np.abs(mi["g"])) < _G_ACCEPT_STALLED
-                      and _psd_structured(mi["Hd"][0], mi["Ho"][0], mi["cr"][0], mi["v"][0], _PSD_RTOL)):
-            # converged, or Newton stalled at round-off near the transition (same acceptance rule)
+        if oki[0] or _stalled(mi):
+            # converged, or Newton stalled at round-off near the transition (_ell_stalled_ok)
             found.append((float(mi["F"][0]), k, ti[0], mi))
             continue
-        # nearly singular H (near the straight/wrapped transition): the damped solver's point, if
-        # |dF/dth| < _G_ACCEPT_STALLED and H is positive semi-definite there (up to round-off)
+        # nearly singular H (near the straight/wrapped transition): the damped solver's point, on
+        # the same rule
         md = _ellipsoid_model(t[None], P1, P2, D, W, N, dense=False)
-        if np.max(np.abs(md["g"])) < _G_ACCEPT_STALLED and _psd_structured(md["Hd"][0], md["Ho"][0], md["cr"][0],
-                                                                           md["v"][0], _PSD_RTOL):
+        if _stalled(md):
             found.append((float(md["F"][0]), k, t, md))
     if found:
         _, k, th, m = min(found, key=lambda c: c[0])
@@ -1104,20 +1155,55 @@ def _ellipsoid_fallback(p1, p2, dims, N, raw, k_raw, side):
 
 
 def _dense_derivatives(m):
-    """dL/dp, d2L/dp2 and dth/dp of one problem by a dense solve (see :func:`_ell_derivatives`)."""
-    H = _dense_hessian(m["Hd"][0], m["Ho"][0], m["cr"][0], m["v"][0])
-    n = H.shape[0]
-    e1, e2, l1, l2, Jy = m["e1"][0], m["e2"][0], m["l1"][0], m["l2"][0], m["Jy"][0]
-    P1m = (np.eye(3) - np.outer(e1, e1)) / l1
-    P2m = (np.eye(3) - np.outer(e2, e2)) / l2
-    Fpth = np.zeros((6, n))
-    Fpth[:3, :2] = -P1m @ Jy[0]
-    Fpth[3:, n - 2:] = -P2m @ Jy[-1]
-    X = np.linalg.solve(H, Fpth.T)
-    hess = -Fpth @ X
-    hess[:3, :3] += P1m
-    hess[3:, 3:] += P2m
-    return np.concatenate([e1, e2])[None], hess[None], -X[None]
+    """dL/dp, d2L/dp2 and dth/dp of one problem by a dense solve (:func:`_ell_dense_derivatives_into`)."""
+    N1 = m["Jy"].shape[1]
+    grad, hess, S = np.empty((1, 6)), np.empty((1, 6, 6)), np.empty((1, 2 * N1, 6))
+    _ell_dense_derivatives_into(m["Hd"][0], m["Ho"][0], m["cr"][0], m["v"][0], m["e1"][0], m["e2"][0], m["l1"][0],
+                                m["l2"][0], m["Jy"][0], grad[0], hess[0], S[0])
+    return grad, hess, S
+
+
+@_jit
+def _ell_dense_derivatives_into(Hd, Ho, cr, v, e1, e2, l1, l2, Jy, grad, hess, S):
+    """dL/dp (6,), d2L/dp2 (6,6) and dth/dp (n,6) of one problem (see :func:`_ell_derivatives_into`)
+    by a dense LU solve with the structured Hessian H (blocks Hd, Ho, rank one cr v v^T) made dense:
+    for a point accepted as stalled (:func:`_ell_stalled_ok`) where the band factor of H does not
+    exist. One routine for the restart and the warm path, so that both give the same bits."""
+    N1 = Jy.shape[0]
+    n = 2 * N1
+    H = np.empty((n, n))
+    _ell_dense_into(Hd, Ho, cr, v, H)
+    for i in range(3):
+        grad[i] = e1[i]
+        grad[3 + i] = e2[i]
+    P = np.empty((2, 3, 3))  # the end segments' projectors (I - e e^T) / l
+    for i in range(3):
+        for j in range(3):
+            P[0, i, j] = ((1.0 if i == j else 0.0) - e1[i] * e1[j]) / l1
+            P[1, i, j] = ((1.0 if i == j else 0.0) - e2[i] * e2[j]) / l2
+    Fpth = np.zeros((n, 6))  # F_th,p^T: rows 0, 1 (vertex 0) and n-2, n-1 (vertex N) are non-zero
+    for end in range(2):
+        j = 0 if end == 0 else N1 - 1
+        for c in range(2):
+            for a in range(3):
+                s = 0.0
+                for b in range(3):
+                    s += P[end, a, b] * Jy[j, b, c]
+                Fpth[2 * j + c, 3 * end + a] = -s
+    X = np.linalg.solve(H, Fpth)
+    for a in range(6):
+        for b in range(6):
+            s = 0.0
+            for i in range(n):
+                s += Fpth[i, a] * X[i, b]
+            hess[a, b] = -s
+    for end in range(2):
+        for a in range(3):
+            for b in range(3):
+                hess[3 * end + a, 3 * end + b] += P[end, a, b]
+    for i in range(n):
+        for c in range(6):
+            S[i, c] = -X[i, c]
 
 
 def ellipsoid_wrap(p1, p2, dims, n_chords: int = 32, _warm=None, quadrant: str = "all"):

@@ -63,3 +63,68 @@ def test_restarts_in_a_sweep_match_the_dense_rule(params, task, monkeypatch):
         assert a.converged and b.converged
         scale = np.concatenate([np.ones(11), np.full(4, np.abs(b.z[11:]).max())])
         assert np.all(np.abs(a.z - b.z) <= 1e-12 * scale)
+
+
+def _stalled_pose_paths(params):
+    """The muscles' paths at the Lenhart pose of 45 deg (patellar flexion 30 deg, as in
+    benchmarks/bench_muscles.py), where the gracilis' wrap over GR_at_condyles_r is just past its
+    straight/wrapped transition: its vertex Hessian is singular to round-off."""
+    import math
+
+    from knee3d.kinematics import KneeKinematics
+    from knee3d.muscles import MusclePaths, lenhart_pose_to_q
+    kin = KneeKinematics(params.shank.mass_kg, params.shank.com_m)
+    pose = [kin.compute(lenhart_pose_to_q(math.radians(d), math.radians(30.0))) for d in (45.0, 45.2)]
+    return MusclePaths(load_muscle_set()), pose
+
+
+def test_a_restarts_stalled_point_is_solved_from_its_warm_start(params, monkeypatch):
+    """The restart accepts a point stalled at round-off (|dF/dth| < 1e-6, H semi-definite but not
+    positive definite: Newton cannot take a step from it); the warm path, on the same rule, accepts
+    it from its own warm start at the next evaluation: no restart at the same pose (results equal to
+    the first evaluation's to 1e-12) nor at a pose 0.2 deg away. (Before, the warm path refused
+    that point and the restart ran at every evaluation.)"""
+    from knee3d import paths as P
+    ps, (st, near) = _stalled_pose_paths(params)
+    restarts, accepted = [], []
+    restart, fallback = P.PathSet._restart, we._ellipsoid_restart
+
+    def counting(self, ws, state, pts):
+        restarts.extend(self._wraps[j][3].name for j in np.flatnonzero(state == P.WRAP_ELLIPSOID_RESTART))
+        return restart(self, ws, state, pts)
+
+    def recording(*args):
+        k, th, m = fallback(*args)
+        Lb, z2 = np.empty((2 * th.shape[0], 4)), np.empty(2 * th.shape[0])
+        t_ok, den = we._hessian_factor(m["Hd"][0], m["Ho"][0], m["cr"][0], m["v"][0], Lb, z2)
+        accepted.append((np.abs(m["g"]).max(), bool(t_ok and den > 0.0)))
+        return k, th, m
+
+    monkeypatch.setattr(P.PathSet, "_restart", counting)
+    monkeypatch.setattr(we, "_ellipsoid_restart", recording)
+    ws = ps.workspace()
+    first = ps.evaluate(st, workspace=ws)  # (no warm start: every wrap restarts)
+    j = next(j for j in ps._ell_wraps if ps._wraps[j][3].name == "GR_at_condyles_r")
+    assert "GR_at_condyles_r" in restarts
+    assert any(g < we._G_ACCEPT_STALLED and not pd for g, pd in accepted)  # a stalled point, H not PD
+    warm = ws.snapshot()
+    del restarts[:]
+    again = ps.evaluate(st, workspace=ws)
+    assert restarts == []
+    # the stalled wrap's path as the restart left it; every length and moment arm to 1e-12 (the
+    # other wraps, restarted cold before, now converge from their warm starts)
+    gra = ps.names.index("GRA")
+    assert np.abs(again.length - first.length).max() <= 1e-12
+    assert np.abs(again.jacobian - first.jacobian).max() <= 1e-12
+    assert np.abs(again.hessian[gra] - first.hessian[gra]).max() <= 1e-12 * np.abs(first.hessian[gra]).max()
+    # the warm path's solution is the restart's from the same warm start
+    wth, wp, wS, wk = warm
+    k, th, L, grad, hess, _, _ = we._ellipsoid_fallback(ws.u[j, 0], ws.u[j, 1], ps._wdims[j], ps.ellipsoid_chords,
+                                                        wth[j].copy(), int(wk[j]), ps._wside[j])
+    assert abs(ws.lw[j] - L) <= 1e-12 and np.abs(ws.gw[j] - grad).max() <= 1e-12
+    assert np.abs(ws.hw[j] - hess).max() <= 1e-12 * np.abs(hess).max() and np.abs(ws.wth[j] - th).max() <= 1e-12
+    b = ps.buffers(ws)  # the compiled assembly's route (knee3d.paths.paths_into): nothing left for Python
+    assert P.paths_into(b, st.stacked(), True) == 0
+    assert np.abs(b.L - first.length).max() <= 1e-12
+    ps.evaluate(near, workspace=ws)
+    assert restarts == []
