@@ -468,8 +468,8 @@ def _evaluate_kernel(work, iwork, R, t, J, dJ, cols, second_order, L, dL, d2L, p
     wraps' body numbers). Returns the number of ellipsoid problems left for
     :func:`_ellipsoid_restart` (then the caller finishes: :func:`_finish_wraps`): those without a
     warm start, or that none of the warm path's starts solves; a problem the restart solved is
-    solved from that warm start at the next evaluation, on the restart's acceptance rule
-    (:func:`~knee3d.wrap_ellipsoid._ell_stalled_ok`)."""
+    solved from that warm start at the next evaluation at the same pose, on the restart's
+    acceptance rule (:func:`~knee3d.wrap_ellipsoid._ell_stalled_ok`)."""
     (local, wR0, wc0, wflt, wth, wp, wS, th_new, S_new, dx, d2x, u, U, d2U, lw, gw, hw, body, seg, wint,
      wk) = _carve(work, iwork)
     x, tangents, vertices = _carve_points(pts, iwork[0], iwork[2], iwork[3])

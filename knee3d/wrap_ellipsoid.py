@@ -899,11 +899,14 @@ def _ell_warm_batch(u, dims, code, N, wth, wp, wS, wk, state, lw, gw, hw, vertic
     side, the same again from the unpredicted previous solution th_prev (when the predictor moved
     it); if that fails too and the wrap has a quadrant, the restart's first start with the
     restart's acceptance rule: the damped solver (:func:`_ell_damped_kernel`) from th_prev,
-    finished by Newton (30 iterations); on the quadrant's side, accepted if Newton converged, or if
-    Newton's point, else the damped solver's, is a stalled point (:func:`_ell_stalled_ok`: near the
-    straight/wrapped transition H is singular to round-off and Newton cannot go on). So a solution
-    the restart accepted is accepted again from its own warm start at the same or a nearby pose
-    (instead of the restart running at every evaluation there). The derivatives come from the last
+    finished by Newton (30 iterations); on the quadrant's side, accepted if Newton converged, or,
+    at the previous solution's end points, if Newton's point, else the damped solver's, is a
+    stalled point (:func:`_ell_stalled_ok`: near the straight/wrapped transition H is singular to
+    round-off and Newton cannot go on) and is the previous solution itself (then it is what the
+    restart would return). So a stalled solution the restart accepted is accepted again from its
+    own warm start at the same pose, instead of the restart running at every evaluation there (at
+    other end points stalled points are not unique and the restart's shortest over all its starts
+    decides). The derivatives come from the last
     Newton factor (a stalled point: from its own band factor, else a dense solve,
     :func:`_ell_dense_derivatives_into`, as in :func:`_ellipsoid_fallback`).
 
@@ -1010,9 +1013,19 @@ def _ell_warm_batch(u, dims, code, N, wth, wp, wS, wk, state, lw, gw, hw, vertic
             ok, F, l1, l2, cr, den = _ell_newton_one(th, u[j, 0], u[j, 1], D, W, N, 30, 2e-8, 1e-8, True,
                                                      y, Jy, Y2, FY, gS, g, gf, e1, e2, pen_m, pen_dm, Hd, Ho,
                                                      v, Lb, z2, step, VG)
+            # a stalled point is accepted here only at the end points of the previous solution and
+            # if it is that solution (neither the damped solver nor Newton moved it): then it is
+            # the restart's answer (the restart's cold candidates depend on the end points only, and
+            # its warm candidate is this point), so the result is the restart's bit for bit. At
+            # other end points stalled points are not unique (a flat valley: e.g. 2e-4 rad apart,
+            # 1e-14 m longer, moment arms 4e-9 m apart) and only the restart's shortest over all
+            # its starts decides; the restart runs
+            same = True
+            for c in range(6):
+                same = same and pcat[c] == wp[j, c]
             if _side_ok(y, code[j]):
                 solved = ok
-                if not ok:
+                if not ok and same:
                     solved = _ell_stalled_ok(gf, Hd, Ho, cr, v)  # Newton's point (its last iterate's H)
                     if not solved:  # the damped solver's point: its model and H
                         F, l1, l2, G, _ = _ell_model_into(xr, u[j, 0], u[j, 1], D, W, N, y, Jy, Y2, FY, gS, gf, e1,
@@ -1023,6 +1036,9 @@ def _ell_warm_batch(u, dims, code, N, wth, wp, wS, wk, state, lw, gw, hw, vertic
                             for i in range(N1):
                                 for c in range(2):
                                     th[i, c] = xr[i, c]
+                    for i in range(N1):
+                        for c in range(2):
+                            solved = solved and th[i, c] == wth[j, i, c]
                     if solved:  # derivatives as the restart's (_ellipsoid_fallback): band factor, else dense
                         t_ok, den = _hessian_factor(Hd, Ho, cr, v, Lb, z2)
                         dense = not t_ok or den == 0.0
@@ -1103,8 +1119,9 @@ def _ellipsoid_restart(p1, p2, dims, N, raw, k_raw, side=(-1, 1.0)):
     geodesic over each face). Each start: the damped solver, then Newton (30 iterations). A start's
     point is accepted on the allowed side if Newton converged, else if Newton's point, else the
     damped solver's, is a stalled point (:func:`_ell_stalled_ok`: the rule the warm path applies to
-    this same first start, :func:`_ell_warm_batch`, so that what is accepted here is accepted from
-    it at the next evaluation). Of the accepted points the shortest is returned, so the answer does
+    this same first start, :func:`_ell_warm_batch`, so that a stalled point returned here is
+    accepted from it at the next evaluation at the same end points). Of the accepted points the
+    shortest is returned, so the answer does
     not depend on which start was tried first. Returns (k, th, model at th incl. the structured
     Hessian). Raises WrapError."""
     P1, P2, dims1 = p1[None], p2[None], dims[None]
