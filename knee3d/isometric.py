@@ -452,7 +452,17 @@ def failed_result(knee: IsometricKnee, task: IsometricTask, flexion_rad: float, 
 
 def solve_isometric(knee: IsometricKnee, task: IsometricTask, flexion_rad: float, z0, activation=None,
                     options: SolverOptions = SolverOptions(), data: KneeData | None = None) -> IsometricResult:
+    """Newton solve of the isometric equilibrium at ``flexion_rad`` from ``z0`` (15 unknowns)
+    (:func:`solve_isometric_solution`, its result)."""
+    return solve_isometric_solution(knee, task, flexion_rad, z0, activation, options, data)[0]
+
+
+def solve_isometric_solution(knee: IsometricKnee, task: IsometricTask, flexion_rad: float, z0, activation=None,
+                             options: SolverOptions = SolverOptions(), data: KneeData | None = None):
     """Newton solve of the isometric equilibrium at ``flexion_rad`` from ``z0`` (15 unknowns).
+    Returns (result, problem, solution): the full problem's :class:`~knee3d.problems.Solution` where
+    the full equilibrium converged (its last evaluation gives e.g. the tangent along the flexion,
+    ``problem.tangent``), else None.
 
     If the full solve fails because the patella is unloaded (the quadriceps are slack, as in
     maximum flexion near extension: statics then cannot fix the patella's pose), the tibia and
@@ -507,8 +517,8 @@ def solve_isometric(knee: IsometricKnee, task: IsometricTask, flexion_rad: float
             pass
         return isometric_result(knee, task, flexion_rad, z_u, r, Status.CONVERGED,
                                 "converged (quadriceps slack: patella unloaded)", red.log, red.condition, state,
-                                patella_unloaded=True)
-    return _result_of(knee, task, flexion_rad, sol)
+                                patella_unloaded=True), problem, None
+    return _result_of(knee, task, flexion_rad, sol), problem, (sol if sol.converged else None)
 
 
 def _result_of(knee, task, flexion_rad, sol: Solution) -> IsometricResult:

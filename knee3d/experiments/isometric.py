@@ -23,10 +23,10 @@ import numpy as np
 
 from ..equilibrium import FREE, SolverOptions, TibialLoad, solve_equilibrium
 from ..isometric import (RECOVERABLE, IsometricKnee, IsometricResult, IsometricTask, failed_result,
-                         isometric_result, solve_isometric)
+                         solve_isometric, solve_isometric_solution)
 from ..model import KneeData
 from ..patellofemoral import seat_patella
-from ..problems import ContinuationRules, Status, continuation, newton, predict
+from ..problems import ContinuationRules, Status, continuation, predict
 from .passive import check_flexion_angles
 
 # the first angle's activation: all of it at once; a failed step is halved (and doubled after a
@@ -73,23 +73,9 @@ def solve_with_tangent(knee: IsometricKnee, task: IsometricTask, flexion_rad: fl
     """:func:`~knee3d.isometric.solve_isometric` and the tangent dz/dphi of its solution (rad^-1 in
     the unknowns' units), from the last Newton evaluation (no evaluation of its own:
     :meth:`~knee3d.problems.EquilibriumProblem.tangent`). Returns (result, tangent); the tangent is
-    None where the result is not a converged full equilibrium (e.g. an unloaded patella). The
-    common case (Newton converges from ``z0``) is run here; every other one (a start with the
-    patella unloaded, a failed Newton) is left to ``solve_isometric`` from the same warm starts."""
-    data = knee.default_data() if data is None else data
-    z0 = np.asarray(z0, float)
-    passive_quads = bool(np.all(activation[knee.extensors] <= knee.muscle_set.hill.minimum_activation))
-    if passive_quads and not np.any(z0[11:14]):  # solve_isometric may try the unloaded patella first
-        return solve_isometric(knee, task, flexion_rad, z0, activation, options, data), None
-    problem = knee.problem(flexion_rad, activation)
-    warm = data.snapshot()
-    sol = newton(problem, data, z0, options)
-    if not sol.converged:
-        data.restore(warm)
-        return solve_isometric(knee, task, flexion_rad, z0, activation, options, data), None
-    result = isometric_result(knee, task, flexion_rad, sol.z, sol.r, sol.status, sol.message, sol.log, sol.condition,
-                              knee.state(sol.evaluation))
-    return result, problem.tangent(sol, "tibia_flexion")
+    None where the result is not a converged full equilibrium (e.g. an unloaded patella)."""
+    res, problem, sol = solve_isometric_solution(knee, task, flexion_rad, z0, activation, options, data)
+    return res, (problem.tangent(sol, "tibia_flexion") if sol is not None else None)
 
 
 def _force_guess(knee, z, flexion_rad, activation, data=None):
