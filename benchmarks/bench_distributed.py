@@ -1,7 +1,7 @@
 """A sensitivity study on a ``dask.distributed`` cluster of worker processes: throughput and the
 scheduler's overhead per task, beside the same study solved serially in this process.
 
-    python benchmarks/bench_distributed.py [--quick] [--samples 2] [--workers 1 2] [--batch-size 1 4]
+    python benchmarks/bench_distributed.py [--quick | --smoke] [--samples 2] [--workers 1 2] [--batch-size 1 4]
 
 The study is the Morris study of bench_sensitivity.py (ligaments-contact, r trajectories, the
 extension sweep 0-90 deg in 10 deg steps), run by ``run_study`` as the CLI runs it with
@@ -19,6 +19,9 @@ computed on its worker):
   scheduler's dispatch latency seen by a busy worker).
 
 The machine has 2 cores: with 2 workers nothing else should run (the load average is printed).
+``--smoke`` runs the same code at tiny sizes: the first 2 parameters of the space, r = 2 (6
+samples) x 2 angles (0, 10 deg), serially and on 1 worker process in batches of 2 (3 tasks): it
+checks that the benchmark runs, its figures mean nothing.
 """
 
 import argparse
@@ -26,6 +29,7 @@ import os
 import shutil
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -38,10 +42,12 @@ from knee3d.experiments.sensitivity.space import resolve_space_path, space_from_
 ANGLES = tuple(float(a) for a in range(0, 91, 10))
 
 
-def morris_space(model):
+def morris_space(model, first=None):
+    """The ligaments-contact space (only its ``first`` parameters, after expanding its patterns, if given)."""
     import tomllib
-    return space_from_dict({"parameters": tomllib.loads(resolve_space_path("ligaments-contact").read_text())
-                            ["parameters"]}, model)
+    space = space_from_dict({"parameters": tomllib.loads(resolve_space_path("ligaments-contact").read_text())
+                             ["parameters"]}, model)
+    return space if first is None else replace(space, parameters=space.parameters[:first])
 
 
 def task_stream_figures(records, wall_s, workers, first=False):
@@ -87,33 +93,38 @@ def run_on_cluster(model, space, spec, nominal, folder, workers, batch_size=1):
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true", help="two trajectories, 2 workers, batches of 1 only")
+    ap.add_argument("--smoke", action="store_true",
+                    help="2 parameters, 2 trajectories x 2 angles, 1 worker, batches of 2: that it runs, not how fast")
     ap.add_argument("--samples", type=int, default=2, help="Morris trajectories")
     ap.add_argument("--workers", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--batch-size", type=int, nargs="+", default=[1, 4])
     args = ap.parse_args()
     samples, workers_list, batches = args.samples, args.workers, args.batch_size
+    first, angles = None, ANGLES
     if args.quick:
         samples, workers_list, batches = 2, [2], [1]
+    if args.smoke:
+        samples, workers_list, batches, first, angles = 2, [1], [2], 2, (0.0, 10.0)
     print(f"load average at start: {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
     t_all = time.perf_counter()
     model = ModelParameters.load()
-    space = morris_space(model)
-    nominal = nominal_solution(model, "extension", ANGLES)
-    spec = StudySpec("morris", "extension", ANGLES, samples=samples)
+    space = morris_space(model, first)
+    nominal = nominal_solution(model, "extension", angles)
+    spec = StudySpec("morris", "extension", angles, samples=samples)
     n_samples = samples * (space.dimension + 1)
     print(f"Morris on ligaments-contact ({space.dimension} parameters, r = {samples}: {n_samples} samples x "
-          f"{len(ANGLES)} angles = {n_samples * len(ANGLES)} equilibria)")
+          f"{len(angles)} angles = {n_samples * len(angles)} equilibria)")
     root = Path(tempfile.mkdtemp(prefix="knee3d-bench-dist-"))
     try:
         serial = run_study(model, space, spec, root / "serial", nominal=nominal, progress=False)
-        n = serial.computed * len(ANGLES)
+        n = serial.computed * len(angles)
         print(f"  serial, this process: {n / serial.seconds:.1f} solves/s ({serial.seconds:.2f} s, "
               f"{serial.seconds / serial.computed * 1e3:.1f} ms per sample)")
         for w in workers_list:
             for b in batches:
                 run, tasks, compute, overhead, gap, median, first = run_on_cluster(model, space, spec, nominal,
                                                                                    root / f"w{w}-b{b}", w, b)
-                n = run.computed * len(ANGLES)
+                n = run.computed * len(angles)
                 ok = sum(r["converged"] is True for rows in run.rows.values() for r in rows)
                 print(f"  {w} worker process(es), batches of {b}: {n / run.seconds:.1f} solves/s "
                       f"({run.seconds:.2f} s, {ok}/{n} converged); {tasks} tasks, compute {compute * 1e3:.1f} ms "

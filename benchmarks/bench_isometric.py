@@ -1,6 +1,6 @@
 """Timing of the isometric equilibrium, beside an FD-Jacobian scipy baseline measured in the same run.
 
-    python benchmarks/bench_isometric.py [--quick] [--task extension|flexion|both]
+    python benchmarks/bench_isometric.py [--quick | --smoke] [--task extension|flexion|both]
 
 Figures (median of repeats, one core, compiled kernels already cached):
 * per component at one pose (45 deg, maximum extension): kinematics, ligaments, tibiofemoral
@@ -17,6 +17,8 @@ Figures (median of repeats, one core, compiled kernels already cached):
 The load average is printed: on a busy machine the figures are not comparable. BLAS/LAPACK run
 single-threaded (``OPENBLAS_NUM_THREADS=1`` unless set): the benchmark is for one core, and on
 2 shared cores OpenBLAS's threads make the small dense solves many times slower.
+``--smoke`` runs the same code at tiny sizes (one repeat, both tasks, 3-angle sweeps 44-46 deg):
+it checks that the benchmark runs, its figures mean nothing.
 """
 
 import os
@@ -138,9 +140,11 @@ def scipy_sweep(knee, task, sweep):
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true", help="fewer repeats; extension only")
+    ap.add_argument("--smoke", action="store_true",
+                    help="one repeat, 3-angle sweeps: that it runs, not how fast")
     ap.add_argument("--task", choices=("extension", "flexion", "both"), default="both")
     args = ap.parse_args()
-    rep = 3 if args.quick else 10
+    rep = 1 if args.smoke else 3 if args.quick else 10
     tasks = ("extension",) if args.quick and args.task == "both" else \
         (("extension", "flexion") if args.task == "both" else (args.task,))
     t0 = time.perf_counter()
@@ -155,7 +159,7 @@ def main():
         phi = np.radians(45.0)
         print(f" maximum {name}")
         if name == "extension":
-            components(knee, base.z, phi, act, rep * 20)
+            components(knee, base.z, phi, act, 2 if args.smoke else rep * 20)
         data = knee.create_data()
         t_new, r = median_time(lambda: solve_isometric(knee, task, phi, base.z, activation=act, data=data), rep)
         nfev = {"n": 0}
@@ -179,17 +183,19 @@ def main():
             print(f"    the same, {label}: {t_v * 1e3:7.2f} ms (max |dz| {np.abs(r_v.z - r.z).max():.1e})")
         print(f"  scipy hybr FD-Jacobian, same start: {t_sci * 1e3:7.2f} ms ({nfev['n']} fev, success={s.success}, "
               f"max |dz| vs Newton {np.abs(s.x - r.z).max():.1e})")
-        angles = np.arange(0, 91, 1.0)
+        # the sweep starts at 45 deg (isometric_sweep's default, the scipy sweep's seed) and goes both ways
+        angles = np.arange(44, 47, 1.0) if args.smoke else np.arange(0, 91, 1.0)
+        n, span = len(angles), f"{angles[0]:g}-{angles[-1]:g} deg"
         t_sw, sw = median_time(lambda: isometric_sweep(knee, task, angles), 1)
         ok = sum(x.converged for x in sw.results)
         its = sum(x.iterations for x in sw.results)
-        print(f"  91-angle {name} sweep (0-90 deg): {t_sw:6.3f} s ({ok}/91 converged, {its} Newton iterations, "
-              f"{t_sw / 91 * 1e3:.2f} ms per angle)")
+        print(f"  {n}-angle {name} sweep ({span}): {t_sw:6.3f} s ({ok}/{n} converged, {its} Newton iterations, "
+              f"{t_sw / n * 1e3:.2f} ms per angle)")
         with _variant("elements"):
             t_se, _ = median_time(lambda: isometric_sweep(knee, task, angles), 1)
         print(f"    the same, every evaluation by the elements' methods: {t_se:6.3f} s")
         t_ss, (n_ok, n_fev) = median_time(lambda: scipy_sweep(knee, task, sw), 1)
-        print(f"  same 91 angles with scipy hybr FD-Jacobian: {t_ss:6.3f} s ({n_ok}/91 succeeded, {n_fev} fev)")
+        print(f"  same {n} angles with scipy hybr FD-Jacobian: {t_ss:6.3f} s ({n_ok}/{n} succeeded, {n_fev} fev)")
 
 
 if __name__ == "__main__":

@@ -3,6 +3,7 @@ the packaged knee (wraps, exact dL/dq and d2L/dq2), and the isometric Hill solve
 
     python benchmarks/bench_muscles.py                        # all figures
     python benchmarks/bench_muscles.py --quick                # fewer repetitions
+    python benchmarks/bench_muscles.py --smoke                # 45 deg only, 2 calls per median
     python benchmarks/bench_muscles.py --baseline OLD.py      # also an older knee3d/paths.py, same run
 
 Prints, at a few knee flexion angles (Lenhart pose, patellar flexion 30 deg), the median wall time
@@ -21,7 +22,8 @@ sweep, new state objects) for a copy of an older ``knee3d/paths.py`` (e.g. ``git
 HEAD:knee3d/paths.py > /tmp/paths_old.py``), built from the same paths and timed call by call
 alternately with the current module, so that both see the same machine load; the two are also
 compared (max |L_new - L_old|, relative max |dL/dq| and |d2L/dq2| differences). ``--repeat``:
-calls per median (default 300).
+calls per median (default 300). ``--smoke``: the same code at 45 deg only, 2 calls per median
+(1 cold call): it checks that the benchmark runs, its figures mean nothing.
 The kinematics (``KneeKinematics.compute``) are evaluated outside the timed region. BLAS/LAPACK
 run single-threaded (``OPENBLAS_NUM_THREADS=1`` unless set).
 """
@@ -113,9 +115,9 @@ def ellipsoid_problems(ps, state):
     return sum(bool(_segment_hits_ellipsoid(ws.u[j, 0], ws.u[j, 1], ps._wdims[j])) for j in ps._ell_wraps)
 
 
-def bench_paths(label, make, kin, rep, baseline, hill=None):
+def bench_paths(label, make, kin, rep, baseline, hill=None, angles=(10.0, 45.0, 90.0), cold_rep=None):
     print(f" {label}")
-    for deg in (10.0, 45.0, 90.0):
+    for deg in angles:
         st = kin.compute(lenhart_pose_to_q(math.radians(deg), math.radians(30.0)))
         paths = make()
         ws = paths.workspace()  # the warm starts (one per KneeData in the solvers)
@@ -128,7 +130,7 @@ def bench_paths(label, make, kin, rep, baseline, hill=None):
         it = iter(sweep)
         ts = median_time(lambda: paths.evaluate(next(it), second_order=True, workspace=ws), rep)
         try:
-            tc = median_time(lambda: make().evaluate(st, second_order=True), max(5, rep // 10))
+            tc = median_time(lambda: make().evaluate(st, second_order=True), cold_rep or max(5, rep // 10))
             cold = f"{tc * 1e3:7.3f} ms"
         except (WrapError, MuscleSolveError):
             cold = "  fails"  # near a straight/wrapped transition (docs/muscles.md)
@@ -167,20 +169,23 @@ def bench_paths(label, make, kin, rep, baseline, hill=None):
 
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--quick", action="store_true", help="fewer repetitions")
+    ap.add_argument("--smoke", action="store_true", help="45 deg only, 2 calls per median: that it runs")
     ap.add_argument("--baseline", help="an older knee3d/paths.py to time beside the current one")
-    ap.add_argument("--repeat", type=int, help="calls per median (default 300; --quick: 20)")
+    ap.add_argument("--repeat", type=int, help="calls per median (default 300; --quick: 20; --smoke: 2)")
     args = ap.parse_args()
-    rep = args.repeat or (20 if args.quick else 300)
+    rep = args.repeat or (2 if args.smoke else 20 if args.quick else 300)
+    angles = (45.0,) if args.smoke else (10.0, 45.0, 90.0)
+    cold = 1 if args.smoke else None  # fresh PathSets per median (default max(5, repeat // 10))
     baseline = load_baseline(args.baseline) if args.baseline else None
     params = load_parameters()
     ms = load_muscle_set()
     kin = KneeKinematics(params.shank.mass_kg, params.shank.com_m)
     print(f"knee3d path benchmarks: median time of PathSet.evaluate (load average {os.getloadavg()[0]:.2f})")
-    bench_paths("13 muscles (MusclePaths)", lambda: MusclePaths(ms), kin, rep, baseline, HillModel(ms))
+    bench_paths("13 muscles (MusclePaths)", lambda: MusclePaths(ms), kin, rep, baseline, HillModel(ms), angles, cold)
     ligaments = LigamentSet(params)
     bench_paths(f"{len(ligaments.names)} ligaments (LigamentSet.paths)",
-                lambda: PathSet(*constructor_arguments(ligaments.paths)), kin, rep, baseline)
+                lambda: PathSet(*constructor_arguments(ligaments.paths)), kin, rep, baseline, angles=angles, cold_rep=cold)
 
 
 if __name__ == "__main__":

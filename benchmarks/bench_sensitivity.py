@@ -1,6 +1,6 @@
 """Speed of sensitivity studies, each figure beside a finite-difference baseline measured in the same run.
 
-    python benchmarks/bench_sensitivity.py [--quick] [--angle 30] [--samples 2]
+    python benchmarks/bench_sensitivity.py [--quick | --smoke] [--angle 30] [--samples 2]
 
 1. Local sensitivities of every sweep column to all parameters of the packaged spaces
    (ligaments-contact + muscles: 33 parameters) at one angle of maximum extension: the implicit
@@ -14,6 +14,9 @@
    run, per-task compute, overhead and dispatch gap, batch sizes).
 
 The machine has 2 cores: with 2 workers nothing else should run (the load average is printed).
+``--smoke`` runs the same code at tiny sizes: the first 2 parameters of each space, one build
+timed, and the throughput on 1 dask worker for r = 2 (6 samples) x 2 angles (0, 10 deg), both
+solvers: it checks that the benchmark runs, its figures mean nothing.
 """
 
 import argparse
@@ -21,6 +24,7 @@ import os
 import shutil
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -29,19 +33,29 @@ from knee3d.experiments.sensitivity.local import fd_sensitivities, local_sensiti
 from knee3d.experiments.sensitivity.model import ModelParameters
 from knee3d.experiments.sensitivity.runner import StudySpec, local_cluster, run_study
 from knee3d.experiments.sensitivity.solve import nominal_solution
-from knee3d.experiments.sensitivity.space import resolve_space_path, space_from_dict
+from knee3d.experiments.sensitivity.space import ParameterSpace, resolve_space_path, space_from_dict
 
 
-def combined_space(model):
+def packaged_space(model, name, first=None):
+    """A packaged space (only its ``first`` parameters, after expanding its patterns, if given)."""
+    import tomllib
+    space = space_from_dict({"parameters": tomllib.loads(resolve_space_path(name).read_text())["parameters"]}, model)
+    return space if first is None else replace(space, parameters=space.parameters[:first])
+
+
+def combined_space(model, first=None):
+    names = ("ligaments-contact", "muscles")
+    if first is not None:
+        return ParameterSpace(sum((packaged_space(model, name, first).parameters for name in names), ()))
     import tomllib
     entries = []
-    for name in ("ligaments-contact", "muscles"):
+    for name in names:
         entries += tomllib.loads(resolve_space_path(name).read_text())["parameters"]
     return space_from_dict({"parameters": entries}, model)
 
 
-def bench_local(model, angle):
-    space = combined_space(model)
+def bench_local(model, angle, first=None, builds=10):
+    space = combined_space(model, first)
     nominal = nominal_solution(model, "extension", (angle,))
     ift = local_sensitivities(model, space, nominal)
     fd = fd_sensitivities(model, space, nominal)
@@ -57,19 +71,18 @@ def bench_local(model, angle):
           f"{2 * n} Newton solves, {fd.notes['newton_iterations']} iterations)  -> IFT {fd.seconds / ift.seconds:.1f}x")
     print(f"  largest |IFT - FD| / column scale: {diff:.1e}")
     t = time.perf_counter()
-    for _ in range(10):
+    for _ in range(builds):
         model.build()
-    build = (time.perf_counter() - t) / 10
+    build = (time.perf_counter() - t) / builds
     print(f"  both build 2 perturbed knees per parameter: {2 * n} x {build * 1e3:.1f} ms = {2 * n * build:.2f} s of "
           "each figure")
 
 
-def bench_throughput(model, samples, workers_list):
+def bench_throughput(model, samples, workers_list, first=None, angles=tuple(float(a) for a in range(0, 91, 10))):
+    """``angles``: by default the extension sweep of the judged study."""
     from bench_distributed import task_stream_figures
     from dask.distributed import Client, get_task_stream
-    space = space_from_dict({"parameters": __import__("tomllib").loads(
-        resolve_space_path("ligaments-contact").read_text())["parameters"]}, model)
-    angles = tuple(float(a) for a in range(0, 91, 10))  # the extension sweep of the judged study
+    space = packaged_space(model, "ligaments-contact", first)
     nominal = nominal_solution(model, "extension", angles)
     root = Path(tempfile.mkdtemp(prefix="knee3d-bench-"))
     print(f"throughput, Morris on ligaments-contact ({space.dimension} parameters, r = {samples}: "
@@ -106,14 +119,20 @@ def bench_throughput(model, samples, workers_list):
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true", help="one worker count only")
+    ap.add_argument("--smoke", action="store_true",
+                    help="2 parameters per space, 1 worker, 2 trajectories x 2 angles: that it runs, not how fast")
     ap.add_argument("--angle", type=float, default=30.0, help="angle of the local benchmark, deg")
     ap.add_argument("--samples", type=int, default=2, help="Morris trajectories of the throughput benchmark")
     args = ap.parse_args()
     model = ModelParameters.load()
     print(f"load average at start: {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
     t = time.perf_counter()
-    bench_local(model, args.angle)
-    bench_throughput(model, args.samples, (1,) if args.quick else (1, 2))
+    if args.smoke:
+        bench_local(model, args.angle, first=2, builds=1)
+        bench_throughput(model, 2, (1,), first=2, angles=(0.0, 10.0))
+    else:
+        bench_local(model, args.angle)
+        bench_throughput(model, args.samples, (1,) if args.quick else (1, 2))
     print(f"load average at end: {os.getloadavg()[0]:.2f}; total {time.perf_counter() - t:.0f} s")
 
 
