@@ -83,7 +83,7 @@ def measured_package(env, cwd):
         last = (proc.stderr.strip().splitlines() or ["?"])[-1]
         sys.exit(f"knee3d is not importable by {sys.executable} ({last}): install it first, "
                  f"e.g. pip install -e {ROOT}")
-    file, version = proc.stdout.split()[-2:]
+    file, version = proc.stdout.splitlines()[-2:]
     return Path(file).resolve(), version
 
 
