@@ -186,13 +186,16 @@ def main():
         # the sweep starts at 45 deg (isometric_sweep's default, the scipy sweep's seed) and goes both ways
         angles = np.arange(44, 47, 1.0) if args.smoke else np.arange(0, 91, 1.0)
         n, span = len(angles), f"{angles[0]:g}-{angles[-1]:g} deg"
-        t_sw, sw = median_time(lambda: isometric_sweep(knee, task, angles), 1)
+        # one untimed sweep first: the first in a process loads the cached kernels of the paths it is the
+        # first to take (restarts, the unloaded patella), a one-time cost of a few tenths of a second
+        isometric_sweep(knee, task, angles)
+        t_sw, sw = median_time(lambda: isometric_sweep(knee, task, angles), 1 if args.smoke or args.quick else 3)
         ok = sum(x.converged for x in sw.results)
         its = sum(x.iterations for x in sw.results)
         print(f"  {n}-angle {name} sweep ({span}): {t_sw:6.3f} s ({ok}/{n} converged, {its} Newton iterations, "
               f"{t_sw / n * 1e3:.2f} ms per angle)")
         with _variant("elements"):
-            t_se, _ = median_time(lambda: isometric_sweep(knee, task, angles), 1)
+            t_se, _ = median_time(lambda: isometric_sweep(knee, task, angles), 1 if args.smoke or args.quick else 3)
         print(f"    the same, every evaluation by the elements' methods: {t_se:6.3f} s")
         t_ss, (n_ok, n_fev) = median_time(lambda: scipy_sweep(knee, task, sw), 1)
         print(f"  same {n} angles with scipy hybr FD-Jacobian: {t_ss:6.3f} s ({n_ok}/{n} succeeded, {n_fev} fev)")
