@@ -143,6 +143,10 @@ class Muscles(ForceElement):
         h = self.hill.solve(p.length, act, check=False)
         path_accumulate_kernel(h.tendon_force, h.dforce_dlength, p.jacobian, p.hessian if derivatives else _NO_D2L,
                                acc.tau, acc.dtau_dq, derivatives)
+        if derivatives:  # d tau/d a_m = -(dF_m/da_m) dL_m/dq (a muscle's activation moves only its force)
+            d = -(self.hill.dforce_dactivation(h)[:, None] * p.jacobian).T
+            prev = acc.dtau_dinputs.get("activation")
+            acc.dtau_dinputs["activation"] = d if prev is None else prev + d
         return MuscleEvaluation(p, h, act)
 
     kernel = ("knee3d.elements", "muscles_kernel")

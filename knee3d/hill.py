@@ -123,6 +123,23 @@ class HillModel:
             d[ok] = -2.0 * (ln[ok] - 1.0) / consts[0] * out[ok]
         return (out, d) if derivative else out
 
+    def dforce_dactivation(self, solution: HillSolution) -> np.ndarray:
+        """dF_T/da (N per unit activation) of each muscle at ``solution``, at fixed L_MT (implicit
+        function theorem on f(F_T, L_MT, a) = F_T - F0 (a f_L + f_PE) cos(alpha) = 0):
+        dF_T/da = F0 f_L(l_M/l0) cos(alpha) / (1 + c F'_x), and 1 / (1 + c F'_x) = 1 - c dF_T/dL_MT
+        (c = eps0_T l_Ts / F0); 0 for a slack musculotendon unit."""
+        ln = np.asarray(solution.normalized_fiber_length, float)
+        out = np.zeros(ln.shape)
+        taut = np.isfinite(ln)
+        if not taut.any():
+            return out
+        F0, lts = np.asarray(self.F0, float), np.asarray(self.lts, float)
+        c = float(self.hill.tendon_strain_at_one_norm_force) * lts / F0
+        fl = self.active_force_length(ln[taut])
+        cos = np.cos(np.asarray(solution.pennation_angle, float)[taut])
+        out[taut] = F0[taut] * fl * cos * (1.0 - c[taut] * np.asarray(solution.dforce_dlength, float)[taut])
+        return out
+
     def solve(self, length, activation, tol: float = 1e-10, max_iter: int = 100,
               strict: bool = True, check: bool = True) -> HillSolution:
         """Solve f(F_T, L_MT, a) = 0 for F_T for all muscles at once (safeguarded Newton).

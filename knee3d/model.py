@@ -59,7 +59,7 @@ class Accumulator:
     """
 
     __slots__ = ("tau", "dtau_dq", "unit_force", "constraint", "dconstraint_dq", "dconstraint_dmultiplier",
-                 "evaluations")
+                 "evaluations", "dtau_dinputs")
 
     def __init__(self, nq: int, n_multipliers: int, n_equations: int):
         self.tau = np.zeros(nq)
@@ -69,6 +69,9 @@ class Accumulator:
         self.dconstraint_dq = np.zeros((n_equations, nq))
         self.dconstraint_dmultiplier = np.zeros((n_equations, n_multipliers))
         self.evaluations: dict = {}
+        # d tau / d input of the elements that have one (input name -> (nq, n)), e.g. the muscles'
+        # d tau/d activation: added where the derivatives are asked for
+        self.dtau_dinputs: dict = {}
 
     def copy(self) -> "Accumulator":
         """A copy of the arrays (no evaluations)."""
@@ -76,6 +79,7 @@ class Accumulator:
         for name in ("tau", "dtau_dq", "unit_force", "constraint", "dconstraint_dq", "dconstraint_dmultiplier"):
             setattr(new, name, getattr(self, name).copy())
         new.evaluations = {}
+        new.dtau_dinputs = {k: v.copy() for k, v in self.dtau_dinputs.items()}
         return new
 
     def arrays(self) -> AccumulatorArrays:

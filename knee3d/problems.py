@@ -504,6 +504,16 @@ class EquilibriumProblem(Problem):
             worst = max(worst, np.abs(dz[self._rotation]).max() / options.max_rotation_step_rad)
         return dz / worst if worst > 1.0 else dz
 
+    def dresidual_dinput(self, ev: Evaluation, name: str) -> np.ndarray:
+        """dr/du (n_equations, n) of the residual with respect to the input ``name`` (e.g. the muscles'
+        ``activation``) at fixed z, from an evaluation by the elements' methods with derivatives (the
+        accumulator's ``dtau_dinputs``; the constraint equations do not depend on the inputs)."""
+        d = None if ev.compiled or ev.acc is None else ev.acc.dtau_dinputs.get(name)
+        if d is None:
+            raise Knee3dError(f"{self.name}: no d tau/d {name} in this evaluation (an element with that input, "
+                              f"evaluated with derivatives by the elements' methods: evaluate(..., compiled=False))")
+        return np.vstack([d[self.balanced], np.zeros((len(self.equation_index), d.shape[1]))])
+
     def tangent(self, at, coordinate: str) -> np.ndarray:
         """dz/dp along the prescribed ``coordinate`` p at a solution: -(dr/dz)^-1 dr/dp (implicit
         function theorem), ``at`` a converged :class:`Solution` or an :class:`Evaluation` with its

@@ -320,3 +320,42 @@ def test_compiled_newton_on_the_passive_knee(monkeypatch):
     b = newton(p, d2, x0)
     assert a.converged and b.converged and a.iterations == b.iterations
     assert np.abs(a.z - b.z).max() <= 1e-12
+
+
+# ----------------------------------------------------------------------------------------------
+# derivatives with respect to an input
+
+def test_dtau_dactivation_equals_finite_differences(iknee, solved):
+    """The muscles' d tau/d a (each muscle's force moves with its own activation, dF/da from the Hill
+    equilibrium) against central differences of the assembled tau at fixed q; and the problem's
+    dr/da and dz/da = -J^-1 dr/da against re-solved equilibria."""
+    p = iknee.problem(solved.flexion_rad, solved.state.activation)
+    data = iknee.create_data()
+    ev = p.evaluate(data, solved.z, compiled=False)
+    dtau = ev.acc.dtau_dinputs["activation"]
+    a0 = np.asarray(solved.state.activation, float)
+    h = 1e-6
+    q, lam = p.q(solved.z), p.multipliers(solved.z)
+    for m in (0, 4, 8, 12):
+        ap, am = a0.copy(), a0.copy()
+        ap[m] += h
+        am[m] -= h
+        tp = iknee.model.assemble(data, q, lam, {**p.inputs, "activation": ap}, False)[1].tau
+        tm = iknee.model.assemble(data, q, lam, {**p.inputs, "activation": am}, False)[1].tau
+        fd = (tp - tm) / (2 * h)
+        assert np.allclose(dtau[:, m], fd, rtol=1e-6, atol=1e-6 * np.abs(fd).max() + 1e-9), m
+    dr = p.dresidual_dinput(ev, "activation")
+    assert dr.shape == (15, 13) and not dr[12:].any()
+    # dz/da of the flexors' (passive) activation: the equilibrium moves as the implicit function says
+    m = 8
+    dz = -np.linalg.solve(ev.J, dr[:, m])
+    zs = []
+    for s in (1.0, -1.0):
+        a = a0.copy()
+        a[m] += s * 1e-4
+        zs.append(solve_isometric(iknee, IsometricTask("extension"), solved.flexion_rad, solved.z, activation=a,
+                                  data=iknee.create_data()).z)
+    fd = (zs[0] - zs[1]) / 2e-4
+    assert np.allclose(dz, fd, rtol=1e-4, atol=1e-4 * np.abs(fd).max())
+    with pytest.raises(Exception, match="activation"):
+        p.dresidual_dinput(p.evaluate(data, solved.z, outputs=False), "activation")
