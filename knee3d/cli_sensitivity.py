@@ -126,7 +126,7 @@ def _check_scheduler(address: str) -> None:
 def cmd_sensitivity(args) -> int:
     from .experiments.sensitivity.model import ModelParameters
     from .experiments.sensitivity.outputs import parse_outputs
-    from .experiments.sensitivity.solve import nominal_solution
+    from .experiments.sensitivity.solve import nominal_solution, sweep_output_columns
     from .experiments.sensitivity.space import load_space
 
     rep = args.reporter
@@ -150,9 +150,13 @@ def cmd_sensitivity(args) -> int:
         _check_study_folder(out, spec, space, model, args.force)
     try:
         rep.kernels(ISOMETRIC_KERNELS)
+        # the output columns are those of a sweep row: named by one evaluation, checked before any solve
+        # (where that evaluation cannot be made, after the nominal sweep as below)
+        columns = sweep_output_columns(model, args.task, float(angles[0]))
+        if columns is not None:
+            load_input("--outputs", args.outputs, parse_outputs, angles, columns)
         with rep.phase(f"nominal {args.task} sweep {describe_angles(angles)}", len(angles)) as cb:
             nominal = nominal_solution(model, args.task, angles, progress=cb)
-        # the output columns are those of a solved state: checked after the nominal sweep, before any sample
         outputs = load_input("--outputs", args.outputs, parse_outputs, angles, nominal.output_columns)
         if local:
             return _local(args, model, space, nominal, outputs, out)

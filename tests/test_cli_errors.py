@@ -267,14 +267,9 @@ def test_a_folder_of_another_study_is_refused_before_the_nominal_sweep(tmp_path,
     assert not (study / "study.json").exists()
 
 
-def test_sensitivity_outputs_are_checked_before_any_sample(tmp_path, capsys, monkeypatch):
-    """The output columns are those of a solved state: --outputs is checked right after the nominal
-    sweep (one angle here), before the study starts (no study.json, no sample solved)."""
-    import knee3d.experiments.sensitivity.runner as runner
-
-    def refuse(*args, **kwargs):
-        raise AssertionError("the study started before --outputs was checked")
-    monkeypatch.setattr(runner, "run_study", refuse)
+def test_sensitivity_outputs_are_checked_before_any_solve(tmp_path, capsys, no_solves):
+    """The output columns are those of a sweep row, named by one evaluation at a seated start: a wrong
+    --outputs is refused before the nominal sweep (the fixture refuses every solve) and the study."""
     space = tmp_path / "s.toml"
     space.write_text(SPACE)
     assert main(["sensitivity", "--space", str(space), "--method", "morris", "--flexion", "45", "--samples", "2",

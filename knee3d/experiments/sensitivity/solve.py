@@ -21,14 +21,15 @@ import numpy as np
 
 from ...equilibrium import SolverOptions
 from ...errors import Knee3dError, ParameterError
-from ...isometric import (UNLOADED_UNKNOWNS, IsometricKnee, IsometricTask, isometric_result, solve_isometric,
-                          with_message)
+from ...isometric import (RECOVERABLE, UNLOADED_UNKNOWNS, IsometricKnee, IsometricTask, isometric_result,
+                          solve_isometric, with_message)
 from ...model import KneeData
 from ...muscle_parameters import EXTENSORS as QUADRICEPS
 from ...muscles import MuscleSolveError
+from ...patellofemoral import seat_patella
 from ...problems import ContinuationRules, Status, continuation
 from ..columns import isometric_columns
-from ..isometric import isometric_sweep
+from ..isometric import SEAT_TILT_RAD, isometric_sweep
 from .model import ModelParameters
 
 SOLVERS = ("newton", "hybr")
@@ -66,6 +67,25 @@ class NominalSolution:
     @property
     def output_columns(self) -> list[str]:
         return [c for c in self.columns if is_output_column(c)]
+
+
+def sweep_output_columns(model: ModelParameters, task: str, flexion_deg: float) -> list[str]:
+    """The output columns of the study's sweep rows, without solving: the row of one evaluation at
+    a kinematic start (the tibia seated on the femur, the patella seated in its groove), whose names
+    are those of any solved row (the values do not matter). For checking ``--outputs`` before work;
+    None where that start cannot be evaluated (an element's error)."""
+    knee = model.build()
+    t = IsometricTask(task)
+    phi = math.radians(float(flexion_deg))
+    try:
+        q = knee.passive.q_from_free(knee.passive.seated_guess(phi), phi)
+        q[11] = SEAT_TILT_RAD
+        q, _ = seat_patella(knee.pf, knee.kinematics, q, ligament_length_m=knee.pl_length)
+        z = np.concatenate([q[[0, 1, 2, 4, 5]], q[6:12], [50.0, 50.0, 100.0, -t.sign * 10.0]])
+        row = row_at(knee, t, phi, z, knee.task_activation(t, phi), data=knee.create_data())
+    except RECOVERABLE:
+        return None
+    return [c for c in row if is_output_column(c)]
 
 
 def nominal_solution(model: ModelParameters, task: str, angles_deg, progress=None,
