@@ -296,7 +296,7 @@ def make_folder(option: str, folder: Path) -> Path:
 # passive knee's element kernels, and in addition the muscles' and the patellofemoral joint's.
 PASSIVE_KERNELS = ("elements", "contact", "ligaments", "kinematics")
 ISOMETRIC_KERNELS = PASSIVE_KERNELS + ("hill", "patellofemoral", "trochlea")
-COMPILING = "compiling numerical kernels (first run only, ~30-60 s)"
+COMPILING = "compiling numerical kernels (first run only, 1-3 min)"
 
 
 def _numba_cache_dirs(package: Path) -> list[Path]:

@@ -144,7 +144,7 @@ def test_the_compile_note_follows_numba_cache(tmp_path, monkeypatch):
     rep.kernels(("elements", "hill"))  # cold: said once
     rep.kernels(("elements", "hill"))
     assert rep.stream.getvalue() == f"sweep: {COMPILING}\n"
-    assert COMPILING == "compiling numerical kernels (first run only, ~30-60 s)"
+    assert COMPILING == "compiling numerical kernels (first run only, 1-3 min)"
     sub.mkdir(parents=True)
     tag = f"py{sys.version_info.major}{sys.version_info.minor}"
     (sub / f"elements._kernel-31.{tag}.nbi").write_bytes(b"")
