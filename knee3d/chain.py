@@ -1,8 +1,9 @@
 """The compiled assembly of a model: one numba function that runs every element's kernel in order.
 
 Generated once per list of element kernels (with their multiplier and equation offsets) as the source
-of a small module in the user's cache folder (``$KNEE3D_CACHE_DIR``, default ``~/.cache/knee3d``), so
-that numba caches its machine code like the package's own kernels:
+of a small module beside numba's cache of the package (``knee3d/__pycache__/knee3d-chains``;
+``$KNEE3D_CACHE_DIR`` if set; :func:`_cache_dir`), so that numba caches its machine code like the
+package's own kernels:
 
     def assemble(q, bodies, lam, acc, derivatives, p0, x0, p1, x1, ...):
         zero acc
@@ -13,8 +14,9 @@ that numba caches its machine code like the package's own kernels:
         return 0
 
 (``k_i``: the element kernels of ``knee3d.elements``' contract; ``p_i``, ``x_i``: their parameters
-and packed inputs.) The module's name hashes the kernel list and the package's source, so a change
-of any kernel compiles a new assembly instead of reusing a stale one.
+and packed inputs.) The module's name hashes the kernel list and the package's location and source
+(with the modules' modification times), so a changed or touched kernel compiles a new assembly
+instead of reusing one built against other machine code of its kernels.
 """
 
 from __future__ import annotations
@@ -31,9 +33,13 @@ _BUILT: dict = {}
 
 
 def _source_digest() -> str:
-    h = hashlib.sha1()
+    """A hash of the package's location and of its modules' names, sizes, modification times and
+    contents: what numba's own cache of the kernels depends on (a module it finds changed or touched
+    compiles again, and so must every generated module that embeds its kernels)."""
+    h = hashlib.sha1(str(_PACKAGE).encode())
     for path in sorted(_PACKAGE.glob("*.py")):
-        h.update(path.name.encode())
+        st = path.stat()
+        h.update(f"{path.name}:{st.st_size}:{st.st_mtime_ns}:".encode())
         h.update(path.read_bytes())
     return h.hexdigest()[:16]
 
@@ -41,17 +47,32 @@ def _source_digest() -> str:
 _DIGEST = None
 
 
-def _cache_dir() -> Path:
-    root = os.environ.get("KNEE3D_CACHE_DIR") or os.path.join(os.path.expanduser("~"), ".cache", "knee3d")
-    path = Path(root) / "chains"
+def _writable(path: Path) -> bool:
     try:
         path.mkdir(parents=True, exist_ok=True)
-        probe = path / ".write-test"
+        probe = path / f".write-test-{os.getpid()}"
         probe.write_text("")
         probe.unlink()
-    except OSError:  # (no writable home: a temporary folder, compiled again in each new one)
-        path = Path(tempfile.gettempdir()) / f"knee3d-chains-{os.getuid() if hasattr(os, 'getuid') else 0}"
-        path.mkdir(parents=True, exist_ok=True)
+        return True
+    except OSError:
+        return False
+
+
+def _cache_dir() -> Path:
+    """Where the generated modules live: ``$KNEE3D_CACHE_DIR`` if set; else beside numba's cache of the
+    package's kernels (``knee3d/__pycache__/knee3d-chains``), so that the two are made and cleared
+    together: a generated module's cached machine code embeds the kernels it calls and must never be
+    loaded beside kernels compiled by another checkout or after the cache was cleared; else (a
+    read-only installation) the user's cache folder, ``~/.cache/knee3d/chains``."""
+    env = os.environ.get("KNEE3D_CACHE_DIR")
+    candidates = [Path(env) / "chains"] if env else []
+    candidates += [_PACKAGE / "__pycache__" / "knee3d-chains",
+                   Path(os.path.expanduser("~")) / ".cache" / "knee3d" / "chains"]
+    for path in candidates:
+        if _writable(path):
+            return path
+    path = Path(tempfile.gettempdir()) / f"knee3d-chains-{os.getuid() if hasattr(os, 'getuid') else 0}"
+    path.mkdir(parents=True, exist_ok=True)
     return path
 
 

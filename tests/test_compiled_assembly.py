@@ -359,3 +359,30 @@ def test_dtau_dactivation_equals_finite_differences(iknee, solved):
     assert np.allclose(dz, fd, rtol=1e-4, atol=1e-4 * np.abs(fd).max())
     with pytest.raises(Exception, match="activation"):
         p.dresidual_dinput(p.evaluate(data, solved.z, outputs=False), "activation")
+
+
+def test_generated_modules_are_keyed_to_this_checkout(monkeypatch, tmp_path):
+    """The generated modules live beside numba's cache of the package (cleared with it), and their names
+    change with the package's location and with any module's content or modification time: a checkout
+    never loads machine code that embeds another checkout's (or an older compile's) kernels."""
+    import os
+    from pathlib import Path
+    monkeypatch.delenv("KNEE3D_CACHE_DIR", raising=False)
+    assert chain._cache_dir() == Path(chain.__file__).resolve().parent / "__pycache__" / "knee3d-chains"
+    monkeypatch.setenv("KNEE3D_CACHE_DIR", str(tmp_path / "cache"))
+    assert chain._cache_dir() == tmp_path / "cache" / "chains"
+    pkg = tmp_path / "pkg"
+    pkg.mkdir()
+    (pkg / "a.py").write_text("x = 1\n")
+    monkeypatch.setattr(chain, "_PACKAGE", pkg)
+    d0 = chain._source_digest()
+    st = (pkg / "a.py").stat()
+    os.utime(pkg / "a.py", ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))
+    d1 = chain._source_digest()
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "a.py").write_text("x = 1\n")
+    os.utime(other / "a.py", ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))
+    monkeypatch.setattr(chain, "_PACKAGE", other)
+    d2 = chain._source_digest()
+    assert len({d0, d1, d2}) == 3
