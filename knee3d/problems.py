@@ -90,12 +90,11 @@ class Evaluation:
     """The problem at one z: residual, Jacobian (or None), q, multipliers and the elements'
     evaluations (``acc.evaluations``)."""
 
-    __slots__ = ("z", "q", "multipliers", "kin", "acc", "r", "J", "compiled", "has_buffers")
+    __slots__ = ("z", "q", "multipliers", "kin", "acc", "r", "J", "compiled")
 
-    def __init__(self, z, q, multipliers, kin, acc, r, J, compiled: bool = False, has_buffers: bool = True):
+    def __init__(self, z, q, multipliers, kin, acc, r, J, compiled: bool = False):
         self.z, self.q, self.multipliers, self.kin, self.acc, self.r, self.J = z, q, multipliers, kin, acc, r, J
         self.compiled = compiled  # True: residual and Jacobian only (no element evaluations)
-        self.has_buffers = has_buffers  # (compiled: the kernels' output buffers hold this point's outputs)
 
     @property
     def evaluations(self) -> dict:
@@ -464,12 +463,12 @@ class EquilibriumProblem(Problem):
             return (code,)
         return code, z_out, r_out, J_out, accepted, norms, alphas
 
-    def compiled_evaluation(self, data: KneeData, z, r, J, at_last: bool) -> Evaluation:
+    def compiled_evaluation(self, data: KneeData, z, r, J) -> Evaluation:
         """The compiled evaluation at ``z`` (its residual and Jacobian given) that :meth:`compiled_newton`
-        ended at; ``at_last``: the kernels' buffers hold its outputs (the last point evaluated)."""
+        ended at."""
         q, lam = self.q(z), self.multipliers(z)
         kin = self.model.kinematics.compute(q, True, self.model.patella_derivatives, data=data.pin)
-        return Evaluation(z, q, lam, kin, None, r, J, True, at_last)
+        return Evaluation(z, q, lam, kin, None, r, J, True)
 
     def with_outputs(self, data: KneeData, ev: Evaluation) -> Evaluation:
         """``ev`` with the elements' evaluations: from the kernels' outputs when ``ev`` is the data's
@@ -609,7 +608,9 @@ def newton(problem: Problem, data: KneeData, z0, options: SolverOptions = Solver
     if fast is not None and fast[0] >= 0:
         code, z, r, Jr, accepted, norms, alphas = fast
         log = [IterationRecord(i + 1, float(norms[i]), float(alphas[i]), "newton") for i in range(accepted)]
-        ev = last = problem.compiled_evaluation(data, z, r, Jr, at_last=code != 3)
+        ev = problem.compiled_evaluation(data, z, r, Jr)
+        # handed back (3): the kernels' buffers hold a later trial point's outputs, not z's
+        last = ev if code != 3 else None
         start = accepted
     else:
         try:
@@ -618,8 +619,6 @@ def newton(problem: Problem, data: KneeData, z0, options: SolverOptions = Solver
             return Solution(problem, Status.EVALUATION_FAILED, str(exc), z, np.full(problem.n_equations, np.inf), (),
                             cond)
         r, Jr = ev.r, ev.J
-    if start and not ev.has_buffers:
-        last = None  # (the kernels' buffers hold a later trial point's outputs)
     for it in range(start, opts.max_iterations + 1):
         rs = scale * r
         merit = 0.5 * rs @ rs
